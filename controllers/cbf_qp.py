@@ -1,0 +1,470 @@
+"""The centralized CLF-CBF quadratic program, eq. (19) of the paper.
+
+Decision vector x = [u_1, u_2, u_3, u_4, zeta_1, zeta_2] in R^10 (u_k in R^2,
+m/s). The objective is 1/2 u^T Q u + w1 zeta_1^2 + w2 zeta_2^2 with Q = I_8.
+The constraints, in row order, are
+
+====================  ==========================================================
+rows                  constraint
+====================  ==========================================================
+0..3   edges (4)      <u_i - u_j, e_ij> = -k (|p_ij| - d)   (k = 0: eq. (4))
+4      shape (7)      -<u_1 - u_3, e_13> (dmin + dmax - 2|p_13|) <= eta h_s^3
+5      CLF 1 (19)     <sum_k u_k, p_cT> + beta_T |p_cT|^2 <= zeta_1
+6      CLF 2 (19)     (|p_1c| - R) <u_1 - u_c, e_1c> + beta_c (|p_1c| - R)^2 <= zeta_2
+7..    obstacles (18) -<u_lambda*_m, n_m> <= gamma h_m^3,  n_m = unit(p_lambda*_m,o)
+...    vehicles       -<u_k, unit(p_k,o)> <= gamma (|p_k,o| - R_o - r_v)^3
+                      (safety extension, only when vehicle_radius > 0)
+last 8 box (2)        -u_max <= u_k^x, u_k^y <= u_max
+====================  ==========================================================
+
+Here e_ij is the unit vector of p_i - p_j, p_c and u_c are the *means* of the
+positions and inputs (the reading notes' typo fix), h_s is eq. (6) and
+h_m = |p_lambda*_m,o| - R_o. The obstacle rows are eq. (18) divided by
+|p_lambda*_m,o| > 0, which leaves the half-space unchanged and keeps the rows
+unit-scaled. In each row, the u-part of A x is the time derivative of a
+function of p under p_dot = u: edge rows d|p_ij|/dt; shape row -dh_s/dt;
+CLF 1 4 dU_1/dt with U_1 = |p_cT|^2 / 2; CLF 2 dU_2/dt with
+U_2 = (|p_1c| - R)^2 / 2; obstacle rows -dh_m/dt with lambda* held fixed;
+vehicle rows -d|p_k,o|/dt.
+
+OSQP is set up once with a fixed sparsity pattern; every step only updates
+the matrix values and bounds and warm-starts from the previous solution.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import math
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from controllers.geometry import EDGES
+
+OSQP_SETTINGS = dict(
+    eps_abs=1e-7,
+    eps_rel=1e-7,
+    polishing=False,
+    max_iter=4000,
+    warm_starting=True,
+    verbose=False,
+)
+"""OSQP settings. At these tolerances over 99% of the iterates of the paper
+run already meet every row to FEASIBILITY_TOL; the rest are polished on
+their active set (:meth:`CbfQp._certified`). OSQP's own polishing is off:
+it regularizes the KKT system and misses bounds by ~1e-6 here."""
+
+FEASIBILITY_TOL = 1e-6
+"""Largest constraint violation an accepted solution may have [row units]."""
+
+REFINE_EPS = 1e-9
+"""Tolerance of the second OSQP solve when the first one cannot be certified."""
+
+ACTIVE_TOL = 1e-7
+"""|y| above which OSQP's dual marks a row active for the polish step."""
+
+PRIMAL_ACTIVE_TOL = 1e-5
+"""Relative distance to a bound at which OSQP's iterate marks a row active
+(the second active-set guess)."""
+
+OBJECTIVE_TOL = 1e-4
+"""A polished point may exceed OSQP's objective by this relative amount."""
+
+_USABLE_STATUS = (
+    osqp.SolverStatus.OSQP_SOLVED,
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+)
+
+_NORM_EPS = 1e-12
+_EDGE_PAIRS = tuple((int(i), int(j)) for i, j in EDGES)
+
+
+@dataclass(frozen=True)
+class QpParams:
+    """What the QP needs to know; the runners build it from a Scenario.
+
+    Attributes:
+        edge_length: d [m].
+        eta, delta_min [m], delta_max [m]: shape barrier, eqs. (5)-(7).
+        beta_T, beta_c [1/s], w1, w2: CLF rows and slack penalties.
+        gamma: obstacle barrier gain, eq. (18).
+        u_max: per-component input bound, eq. (2) [m/s].
+        edge_stabilization: k of the edge rows [1/s]; 0 is eq. (4).
+        target: p_T, shape (2,) [m]; standoff_radius: R [m].
+        obstacle_centers: (M, 2) [m]; obstacle_radii: (M,) [m], already
+            inflated by any safety margin.
+        vehicle_radius: r_v of the per-vehicle barrier [m]; 0 disables.
+    """
+
+    edge_length: float
+    target: tuple[float, float]
+    standoff_radius: float
+    obstacle_centers: tuple[tuple[float, float], ...] = ()
+    obstacle_radii: tuple[float, ...] = ()
+    eta: float = 5.0
+    delta_min: float = 1.0
+    delta_max: float = 3.87
+    beta_T: float = 2.0
+    beta_c: float = 2.0
+    w1: float = 2.0
+    w2: float = 4.0
+    gamma: float = 10.0
+    u_max: float = 1.0
+    edge_stabilization: float = 0.0
+    vehicle_radius: float = 0.0
+
+    @property
+    def num_obstacles(self) -> int:
+        return len(self.obstacle_radii)
+
+
+@dataclass
+class QpResult:
+    """Outcome of one control step.
+
+    Attributes:
+        u: Velocity input per UAV, shape (4, 2) [m/s]; zero after a fallback.
+        slack: (zeta_1, zeta_2).
+        status: OSQP's status string ("solved", "primal infeasible", ...).
+        fallback: True when the solution was rejected and u = 0 was sent.
+        iterations: ADMM iterations.
+        lambda_weights: lambda*_m, (M, 4); lambda_points: (M, 2) [m].
+        h_obstacle: h_lambda*_m = |p_lambda*,o| - R_o, (M,) [m], with the
+            radii the QP used.
+        h_shape: h_s of eq. (6) [m^2].
+    """
+
+    u: np.ndarray
+    slack: np.ndarray
+    status: str
+    fallback: bool
+    iterations: int
+    lambda_weights: np.ndarray
+    lambda_points: np.ndarray
+    h_obstacle: np.ndarray
+    h_shape: float
+
+
+@dataclass
+class ConstraintRows:
+    """Dense rows of eq. (19) at one state: lower <= A x <= upper.
+
+    A has shape (m, 10); ``names`` labels each row.
+    """
+
+    A: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    names: list[str] = field(default_factory=list)
+
+
+class CbfQp:
+    """Eq. (19) with a persistent OSQP instance.
+
+    Args:
+        params: QP parameters.
+    """
+
+    def __init__(self, params: QpParams) -> None:
+        self.params = params
+        m_obs = params.num_obstacles
+        self._centers = np.array(params.obstacle_centers, dtype=float).reshape(-1, 2)
+        self._radii = np.array(params.obstacle_radii, dtype=float)
+        self._target = np.array(params.target, dtype=float)
+        self._vehicle_rows = params.vehicle_radius > 0 and m_obs > 0
+        n_vehicle = 4 * m_obs if self._vehicle_rows else 0
+
+        self.row_edges = slice(0, 4)
+        self.row_shape = 4
+        self.row_clf_target = 5
+        self.row_clf_circle = 6
+        self.row_obstacles = slice(7, 7 + m_obs)
+        self.row_vehicles = slice(7 + m_obs, 7 + m_obs + n_vehicle)
+        self.row_box = slice(7 + m_obs + n_vehicle, 15 + m_obs + n_vehicle)
+        self.num_rows = 15 + m_obs + n_vehicle
+
+        pattern = np.zeros((self.num_rows, 10), dtype=bool)
+        for row, (i, j) in enumerate(EDGES):
+            pattern[row, [2 * i, 2 * i + 1, 2 * j, 2 * j + 1]] = True
+        pattern[self.row_shape, [0, 1, 4, 5]] = True
+        pattern[self.row_clf_target, list(range(8)) + [8]] = True
+        pattern[self.row_clf_circle, list(range(8)) + [9]] = True
+        pattern[self.row_obstacles, :8] = True
+        for m in range(m_obs if self._vehicle_rows else 0):
+            for k in range(4):
+                pattern[self.row_vehicles.start + 4 * m + k, [2 * k, 2 * k + 1]] = True
+        pattern[self.row_box, :8] = np.eye(8, dtype=bool)
+        # CSC order: column by column, rows ascending within a column.
+        cols, rows = np.nonzero(pattern.T)
+        self._nz_rows, self._nz_cols = rows, cols
+        self.names = (
+            [f"edge({i + 1},{j + 1})" for i, j in EDGES]
+            + ["shape", "clf_target", "clf_circle"]
+            + [f"obstacle{m + 1}" for m in range(m_obs)]
+            + [f"vehicle{k + 1}_obstacle{m + 1}" for m in range(n_vehicle // 4) for k in range(4)]
+            + [f"box_u{k // 2 + 1}{'xy'[k % 2]}" for k in range(8)]
+        )
+
+        # (row, col) of every value _assemble writes, in the order it writes them.
+        fill = [(r, c) for r, (i, j) in enumerate(EDGES) for c in (2 * i, 2 * i + 1, 2 * j, 2 * j + 1)]
+        fill += [(self.row_shape, c) for c in (0, 1, 4, 5)]
+        fill += [(self.row_clf_target, c) for c in range(8)]
+        fill += [(self.row_clf_circle, c) for c in range(8)]
+        fill += [(self.row_obstacles.start + m, c) for m in range(m_obs) for c in range(8)]
+        fill += [(self.row_vehicles.start + 4 * m + k, c) for m in range(n_vehicle // 4)
+                 for k in range(4) for c in (2 * k, 2 * k + 1)]
+        self._fill_r, self._fill_c = (np.array(v, dtype=int) for v in zip(*fill))
+        self._target_xy = (float(self._target[0]), float(self._target[1]))
+        self._obstacles = [(float(c[0]), float(c[1]), float(r))
+                           for c, r in zip(self._centers, self._radii)]
+        self._vehicle_obstacles = [(x, y, r + params.vehicle_radius) for x, y, r in self._obstacles]
+        self._A = np.zeros((self.num_rows, 10))
+        self._A[self.row_box, :8] = np.eye(8)
+        self._A[self.row_clf_target, 8] = -1.0
+        self._A[self.row_clf_circle, 9] = -1.0
+        self._lower = np.full(self.num_rows, -np.inf)
+        self._upper = np.full(self.num_rows, np.inf)
+        self._lower[self.row_box] = -params.u_max
+        self._upper[self.row_box] = params.u_max
+        self._has_lower = np.zeros(self.num_rows, dtype=bool)
+        self._has_lower[self.row_edges] = True
+        self._has_lower[self.row_box] = True
+        self._is_equality = np.zeros(self.num_rows, dtype=bool)
+        self._is_equality[self.row_edges] = True
+
+        p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
+        self._p_diag = p_diag
+        self._p_inv = 1.0 / p_diag
+        P = sp.diags(p_diag).tocsc()
+        self._P = P
+        self._solver: osqp.OSQP | None = None
+        self.failures = 0
+        self.refinements = 0
+        self.resetups = 0
+        self.solves = 0
+
+    # ------------------------------------------------------------- assembly
+
+    def constraint_rows(self, p: np.ndarray) -> ConstraintRows:
+        """The rows of eq. (19) at positions p (4, 2) [m], as dense copies."""
+        self._assemble(p)
+        return ConstraintRows(self._A.copy(), self._lower.copy(), self._upper.copy(),
+                              list(self.names))
+
+    def _assemble(self, p: np.ndarray) -> QpResult:
+        """Fill the persistent row buffers at positions p (4, 2) [m].
+
+        The geometry of four points is done in Python floats: at this size a
+        float operation costs ~50 ns and a numpy call ~1-2 us, and this runs
+        at the control rate next to an OSQP solve of similar cost.
+
+        Returns a result stub holding this state's lambda*-points and
+        barrier values.
+        """
+        prm = self.params
+        lower, upper = self._lower, self._upper
+        (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.tolist()
+        xs, ys = (x1, x2, x3, x4), (y1, y2, y3, y4)
+        vals: list[float] = []
+
+        # Edge rows, eq. (4) with stabilization.
+        k_edge, d = prm.edge_stabilization, prm.edge_length
+        ex, ey, ln = [0.0] * 4, [0.0] * 4, [0.0] * 4
+        for r, (i, j) in enumerate(_EDGE_PAIRS):
+            dx, dy = xs[i] - xs[j], ys[i] - ys[j]
+            n = math.sqrt(dx * dx + dy * dy)
+            ex[r], ey[r], ln[r] = dx, dy, n
+            ux, uy = dx / n, dy / n
+            vals += (ux, uy, -ux, -uy)
+            lower[r] = upper[r] = -k_edge * (n - d)
+
+        # Shape barrier, eq. (7).
+        dx, dy = x1 - x3, y1 - y3
+        d13 = math.sqrt(dx * dx + dy * dy)
+        h_s = (d13 - prm.delta_min) * (prm.delta_max - d13)
+        g = -(prm.delta_min + prm.delta_max - 2.0 * d13) / d13
+        vals += (g * dx, g * dy, -g * dx, -g * dy)
+        upper[4] = prm.eta * h_s ** 3
+
+        # CLF rows of (19), with the mean centroid.
+        cx, cy = 0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4)
+        tx, ty = cx - self._target_xy[0], cy - self._target_xy[1]
+        vals += (tx, ty) * 4
+        upper[5] = -prm.beta_T * (tx * tx + ty * ty)
+        qx, qy = x1 - cx, y1 - cy
+        r1c = math.sqrt(qx * qx + qy * qy)
+        err = r1c - prm.standoff_radius
+        s_c = err / max(r1c, _NORM_EPS)
+        vx, vy = s_c * qx, s_c * qy
+        vals += (0.75 * vx, 0.75 * vy) + (-0.25 * vx, -0.25 * vy) * 3
+        upper[6] = -prm.beta_c * err * err
+
+        # Obstacle rows, eq. (18), one per obstacle at its lambda*-point.
+        m_obs = prm.num_obstacles
+        weights = np.zeros((m_obs, 4))
+        points = np.empty((m_obs, 2))
+        h_obs = np.empty(m_obs)
+        gamma = prm.gamma
+        row = self.row_obstacles.start
+        for m, (ox, oy, radius) in enumerate(self._obstacles):
+            best = (math.inf, 0, 0.0, 0.0, 0.0)
+            for r, (i, j) in enumerate(_EDGE_PAIRS):
+                # segment p_i + t (p_j - p_i); (ex, ey) = p_i - p_j
+                ax, ay = ox - xs[i], oy - ys[i]
+                t = -(ax * ex[r] + ay * ey[r]) / (ln[r] * ln[r])
+                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                px, py = xs[i] - t * ex[r], ys[i] - t * ey[r]
+                dist2 = (px - ox) ** 2 + (py - oy) ** 2
+                if dist2 < best[0]:
+                    best = (dist2, r, t, px, py)
+            dist2, r, t, px, py = best
+            i, j = _EDGE_PAIRS[r]
+            weights[m, i] = 1.0 - t
+            weights[m, j] += t
+            points[m] = px, py
+            dist = math.sqrt(dist2)
+            h = dist - radius
+            h_obs[m] = h
+            # Divided by |p_lambda*,o| > 0: the same half-space, better scaled.
+            nx, ny = (px - ox) / dist, (py - oy) / dist
+            for k in range(4):
+                w = weights[m, k]
+                vals += (-w * nx, -w * ny)
+            upper[row + m] = gamma * h ** 3
+
+        # Per-vehicle footprint barriers (safety extension).
+        if self._vehicle_rows:
+            row = self.row_vehicles.start
+            for m, (ox, oy, clear) in enumerate(self._vehicle_obstacles):
+                for k in range(4):
+                    dx, dy = xs[k] - ox, ys[k] - oy
+                    dist = math.sqrt(dx * dx + dy * dy)
+                    vals += (-dx / dist, -dy / dist)
+                    upper[row + 4 * m + k] = gamma * (dist - clear) ** 3
+
+        self._A[self._fill_r, self._fill_c] = vals
+        return QpResult(
+            u=np.zeros((4, 2)), slack=np.zeros(2), status="unsolved", fallback=False,
+            iterations=0, lambda_weights=weights, lambda_points=points,
+            h_obstacle=h_obs, h_shape=h_s,
+        )
+
+    # ------------------------------------------------------------- solve
+
+    def solve(self, p: np.ndarray) -> QpResult:
+        """Solve eq. (19) at positions p (4, 2) [m].
+
+        A solution is accepted only when OSQP reports ``solved`` and it is
+        finite. Otherwise the documented fallback u = 0 is returned (hover:
+        Theorem 4's always-feasible input), ``fallback`` is set and
+        :attr:`failures` is incremented.
+        """
+        result = self._assemble(p)
+        if self._solver is None:
+            self._setup()
+        else:
+            self._solver.update(Ax=self._A[self._nz_rows, self._nz_cols], l=self._lower,
+                                u=self._upper)
+        self.solves += 1
+        solution = self._solver.solve(raise_error=False)
+        iterations = int(solution.info.iter)
+        x = self._certified(solution)
+        if x is None:
+            # Recovery 1: tighter tolerance, warm-started.
+            self.refinements += 1
+            self._solver.update_settings(eps_abs=REFINE_EPS, eps_rel=REFINE_EPS)
+            solution = self._solver.solve(raise_error=False)
+            self._solver.update_settings(eps_abs=OSQP_SETTINGS["eps_abs"],
+                                         eps_rel=OSQP_SETTINGS["eps_rel"])
+            iterations += int(solution.info.iter)
+            x = self._certified(solution)
+        if x is None:
+            # Recovery 2: a fresh OSQP instance on this state (new scaling, cold start).
+            self.resetups += 1
+            self._setup()
+            solution = self._solver.solve(raise_error=False)
+            iterations += int(solution.info.iter)
+            x = self._certified(solution)
+        result.status = solution.info.status
+        result.iterations = iterations
+        if x is not None:
+            result.u = x[:8].reshape(4, 2).copy()
+            result.slack = x[8:10].copy()
+        else:
+            result.status = f"{solution.info.status} (not certified)"
+            result.fallback = True
+            self.failures += 1
+        return result
+
+    def _setup(self) -> None:
+        """Create the OSQP instance on the first state's data, so that its
+        Ruiz equilibration sees real magnitudes; the pattern is fixed."""
+        A0 = sp.csc_matrix((self._A[self._nz_rows, self._nz_cols], (self._nz_rows, self._nz_cols)),
+                           shape=(self.num_rows, 10))
+        A0.sort_indices()
+        if A0.nnz != self._nz_rows.size:
+            raise RuntimeError("OSQP pattern lost an explicit zero")
+        self._solver = osqp.OSQP()
+        self._solver.setup(self._P, np.zeros(10), A0, self._lower, self._upper, **OSQP_SETTINGS)
+
+    def _violation(self, x: np.ndarray) -> float:
+        ax = self._A @ x
+        return max(float(np.max(self._lower - ax)), float(np.max(ax - self._upper)))
+
+    def _certified(self, solution: object) -> np.ndarray | None:
+        """A feasible, optimal point from this OSQP result, or None.
+
+        OSQP's iterate is taken when OSQP reports ``solved`` and it meets
+        every row to FEASIBILITY_TOL. Otherwise its active set, guessed first
+        from the dual and then from the primal iterate, is polished
+        (:meth:`_polish`): the equality-constrained QP on that set is solved
+        exactly, and the result is taken when it is feasible and no worse
+        than OSQP's objective by more than OBJECTIVE_TOL (relative).
+        """
+        info = solution.info  # type: ignore[attr-defined]
+        x, y = solution.x, solution.y  # type: ignore[attr-defined]
+        if info.status_val not in _USABLE_STATUS:
+            return None
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            return None
+        if info.status_val == osqp.SolverStatus.OSQP_SOLVED and self._violation(x) <= FEASIBILITY_TOL:
+            return x
+        f_osqp = float(x @ (self._p_diag * x))
+        f_limit = f_osqp + OBJECTIVE_TOL * (1.0 + abs(f_osqp))
+        for upper_active, active in (self._active_from_dual(y), self._active_from_primal(x)):
+            polished = self._polish(upper_active, active)
+            if polished is not None and float(polished @ (self._p_diag * polished)) <= f_limit:
+                return polished
+        return None
+
+    def _active_from_dual(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(upper-active, active) row masks from OSQP's dual y."""
+        upper_active = (y > ACTIVE_TOL) | self._is_equality
+        return upper_active, upper_active | (y < -ACTIVE_TOL)
+
+    def _active_from_primal(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(upper-active, active) row masks: rows within PRIMAL_ACTIVE_TOL of a bound."""
+        ax = self._A @ x
+        upper_active = self._upper - ax <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(self._upper))
+        upper_active |= self._is_equality
+        lower_active = self._has_lower & (
+            ax - self._lower <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(self._lower)))
+        return upper_active, upper_active | lower_active
+
+    def _polish(self, upper_active: np.ndarray, active: np.ndarray) -> np.ndarray | None:
+        """min 1/2 x^T P x s.t. the active rows hold with equality; None unless feasible.
+
+        With P diagonal, x = P^-1 A^T nu where (A P^-1 A^T) nu = b; the
+        least-squares nu also covers rank-deficient (degenerate) active sets.
+        """
+        a = self._A[active]
+        b = np.where(upper_active, self._upper, self._lower)[active]
+        a_pinv = a * self._p_inv
+        nu = np.linalg.lstsq(a_pinv @ a.T, b, rcond=None)[0]
+        x = a_pinv.T @ nu
+        if not np.all(np.isfinite(x)) or self._violation(x) > FEASIBILITY_TOL:
+            return None
+        return x

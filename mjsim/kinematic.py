@@ -1,0 +1,107 @@
+"""Kinematic runner: the paper's single-integrator model (1), p_dot_k = u_k.
+
+The QP is solved at the control rate and its output held in between (zero-
+order hold), which integrates exactly as p <- p + u dt. Holding a velocity
+for dt stretches each edge by |(u_i - u_j) perpendicular|^2 dt^2 / (2 d) even
+when eq. (4) holds exactly, so after every step the positions are projected
+back onto the edge-length manifold (two Gauss-Newton steps, minimum-norm).
+The size of that correction is logged.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from controllers.cbf_qp import CbfQp
+from controllers.geometry import EDGES
+from mjsim.guidance import qp_params
+from mjsim.runlog import RunLog
+from mjsim.scenario import Scenario
+
+MAX_LOGGED_EVENTS = 5
+
+
+def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
+    """Nearest (to first order) positions with all four edge lengths d.
+
+    Gauss-Newton on c(p) = |p_i - p_j| - d with the minimum-norm step
+    dp = -J^T (J J^T)^-1 c.
+
+    Args:
+        p: (4, 2) [m]. d: edge length [m].
+    Returns:
+        Projected positions, (4, 2) [m].
+    """
+    q = p.copy()
+    jac = np.zeros((4, 8))
+    for _ in range(iterations):
+        e = q[EDGES[:, 0]] - q[EDGES[:, 1]]
+        length = np.linalg.norm(e, axis=1)
+        e_hat = e / length[:, None]
+        for row, (i, j) in enumerate(EDGES):
+            jac[row] = 0.0
+            jac[row, 2 * i:2 * i + 2] = e_hat[row]
+            jac[row, 2 * j:2 * j + 2] = -e_hat[row]
+        step = jac.T @ np.linalg.solve(jac @ jac.T, length - d)
+        q -= step.reshape(4, 2)
+    return q
+
+
+def run_kinematic(scenario: Scenario, duration: float | None = None,
+                  with_safety: bool = False, qp: CbfQp | None = None) -> RunLog:
+    """Fly ``scenario`` on the kinematic model.
+
+    Args:
+        duration: Simulated time [s]; the scenario's by default.
+        with_safety: Apply the scenario's [safety] margins (used for the
+            physics run's kinematic twin); False is eq. (19) as printed.
+        qp: A prepared controller (tests inject one); built from the
+            scenario when None.
+    Returns:
+        The log, sampled at every control step including t = 0 and the end.
+    """
+    duration = scenario.sim.duration if duration is None else duration
+    dt = 1.0 / scenario.guidance.control_rate
+    steps = int(round(duration / dt))
+    params = qp_params(scenario, with_safety)
+    qp = CbfQp(params) if qp is None else qp
+    margin = scenario.safety.obstacle_margin if with_safety else 0.0
+    d = scenario.edge_length
+    m_obs = len(scenario.obstacles)
+
+    t = np.arange(steps + 1) * dt
+    p_log = np.empty((steps + 1, 4, 2))
+    u_log = np.empty((steps + 1, 4, 2))
+    h_obs = np.empty((steps + 1, m_obs))
+    h_shape = np.empty(steps + 1)
+    lam = np.empty((steps + 1, m_obs, 2))
+    slack = np.empty((steps + 1, 2))
+    fallback = np.zeros(steps + 1, dtype=bool)
+    correction = np.zeros(steps + 1)
+    events: list[str] = []
+
+    p = scenario.formation.array
+    start = time.perf_counter()
+    for k in range(steps + 1):
+        result = qp.solve(p)
+        p_log[k], u_log[k] = p, result.u
+        h_obs[k] = result.h_obstacle + margin
+        h_shape[k], lam[k], slack[k] = result.h_shape, result.lambda_points, result.slack
+        if result.fallback:
+            fallback[k] = True
+            if len(events) < MAX_LOGGED_EVENTS:
+                events.append(f"t={t[k]:.3f} s: QP {result.status}; fallback u = 0")
+        if k < steps:
+            moved = p + result.u * dt
+            p = project_edges(moved, d)
+            correction[k + 1] = float(np.max(np.linalg.norm(p - moved, axis=1)))
+    wall = time.perf_counter() - start
+    if fallback.sum() > len(events):
+        events.append(f"... {int(fallback.sum())} QP fallbacks in total")
+    return RunLog(
+        mode="kinematic", t=t, p=p_log, u=u_log, h_obstacle=h_obs, h_shape=h_shape,
+        lambda_point=lam, slack=slack, qp_fallback=fallback,
+        extra={"edge_projection_m": correction}, events=events, wall_time_s=wall,
+    )

@@ -1,0 +1,456 @@
+"""Scenario files: TOML in, one frozen, validated :class:`Scenario` out.
+
+Every check happens here, where input enters the program. An error names the
+offending key and value in one line (:class:`ScenarioError`); after loading,
+the rest of the code trusts the object.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controllers.geometry import EDGES, is_convex_ring, signed_distance_to_polygon
+
+EDGE_TOLERANCE_M = 1e-6
+"""Largest allowed spread of the four initial edge lengths [m]."""
+
+COMPENSATION_MODES = ("none", "feedforward")
+
+
+class ScenarioError(ValueError):
+    """A scenario or option is invalid. ``str(err)`` is a one-line message."""
+
+
+# ---------------------------------------------------------------- dataclasses
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A vertical cylinder; the paper's ball O_m in the plane.
+
+    Attributes:
+        center: (x, y) [m].
+        radius: R_o [m].
+        height: Cylinder height for the 3-D model [m].
+    """
+
+    center: tuple[float, float]
+    radius: float
+    height: float = 4.0
+
+
+@dataclass(frozen=True)
+class Formation:
+    """Initial ring of UAVs 1..4 (ring order) and flight altitude.
+
+    Attributes:
+        positions: Initial hardpoint positions, 4 x (x, y) [m].
+        altitude: Hardpoint height above the floor [m].
+    """
+
+    positions: tuple[tuple[float, float], ...]
+    altitude: float = 1.5
+
+    @property
+    def array(self) -> np.ndarray:
+        """Positions as a fresh (4, 2) array [m]."""
+        return np.array(self.positions, dtype=float)
+
+    @property
+    def edge_length(self) -> float:
+        """d: mean of the four initial edge lengths [m] (they agree to 1e-6)."""
+        p = self.array
+        return float(np.mean(np.linalg.norm(p[EDGES[:, 0]] - p[EDGES[:, 1]], axis=1)))
+
+
+@dataclass(frozen=True)
+class Target:
+    """Stationary target and standoff circle: p_T [m], R [m]."""
+
+    position: tuple[float, float]
+    standoff_radius: float
+
+
+@dataclass(frozen=True)
+class Guidance:
+    """Parameters of the CLF-CBF QP, eq. (19). Defaults are Section IV's.
+
+    Attributes:
+        eta: Shape-barrier gain, eq. (7) [1/s per m^5 .. see README].
+        delta_min, delta_max: Bounds on |p_13|, eq. (5) [m].
+        beta_T, beta_c: CLF rates, eqs. (8)-(9) [1/s].
+        w1, w2: Slack penalties [-].
+        gamma: Obstacle-barrier gain, eq. (18).
+        u_max: Velocity bound per component, eq. (2) [m/s].
+        control_rate: QP rate; the input is held in between [Hz].
+        edge_stabilization: k in <u_i - u_j, e_ij> = -k (|p_ij| - d) [1/s];
+            0 is eq. (4) as printed.
+    """
+
+    eta: float = 5.0
+    delta_min: float = 1.0
+    delta_max: float = 3.87
+    beta_T: float = 2.0
+    beta_c: float = 2.0
+    w1: float = 2.0
+    w2: float = 4.0
+    gamma: float = 10.0
+    u_max: float = 1.0
+    control_rate: float = 100.0
+    edge_stabilization: float = 2.0
+
+
+@dataclass(frozen=True)
+class Safety:
+    """Margins that cover the gap between Assumption 1 and a real plant.
+
+    Used by physics runs only; ``mjsim kinematic`` solves eq. (19) as printed.
+
+    Attributes:
+        obstacle_margin: Added to every obstacle radius in the payload
+            barrier (18) [m]; covers boom thickness and tracking lag.
+        vehicle_radius: Radius of a disc around each hardpoint that gets its
+            own barrier of the form (12) [m]; 0 disables those rows.
+    """
+
+    obstacle_margin: float = 0.15
+    vehicle_radius: float = 0.17
+
+
+@dataclass(frozen=True)
+class Payload:
+    """Total boom-ring mass [kg]; 0 means as light as MuJoCo allows."""
+
+    mass: float = 1.0
+
+
+@dataclass(frozen=True)
+class Flight:
+    """Cascaded PD flight controller (see controllers/flight.py).
+
+    Attributes:
+        compensation: "none" or "feedforward" (static payload weight share).
+        velocity_gain: xy velocity loop gain [1/s].
+        altitude_kp: [1/s^2]; altitude_kd: [1/s].
+        attitude_kp: [1/s^2]; attitude_kd: [1/s] (scaled by the inertia).
+        yaw_kp: [1/s^2]; yaw_kd: [1/s].
+        max_tilt: Largest commanded tilt [rad].
+    """
+
+    compensation: str = "feedforward"
+    velocity_gain: float = 8.0
+    altitude_kp: float = 25.0
+    altitude_kd: float = 10.0
+    attitude_kp: float = 400.0
+    attitude_kd: float = 40.0
+    yaw_kp: float = 25.0
+    yaw_kd: float = 10.0
+    max_tilt: float = 0.5
+
+
+@dataclass(frozen=True)
+class Sim:
+    """Run settings.
+
+    Attributes:
+        duration: Simulated time [s].
+        timestep: Physics step [s]; the control period must be a whole
+            multiple of it.
+        deadlock_time: A formation at rest short of the standoff circle for
+            longer than this is reported as deadlocked [s].
+        deadlock_speed: "At rest" means every UAV slower than this [m/s].
+    """
+
+    duration: float = 100.0
+    timestep: float = 0.001
+    deadlock_time: float = 10.0
+    deadlock_speed: float = 1e-3
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One validated scenario; see the README's schema table."""
+
+    name: str
+    formation: Formation
+    target: Target
+    obstacles: tuple[Obstacle, ...]
+    guidance: Guidance = field(default_factory=Guidance)
+    safety: Safety = field(default_factory=Safety)
+    payload: Payload = field(default_factory=Payload)
+    flight: Flight = field(default_factory=Flight)
+    sim: Sim = field(default_factory=Sim)
+    source: str = "<memory>"
+
+    @property
+    def edge_length(self) -> float:
+        """d [m]."""
+        return self.formation.edge_length
+
+    @property
+    def control_substeps(self) -> int:
+        """Physics steps per control period."""
+        return int(round(1.0 / (self.guidance.control_rate * self.sim.timestep)))
+
+    @property
+    def obstacle_centers(self) -> np.ndarray:
+        """(M, 2) [m]."""
+        return np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 2)
+
+    @property
+    def obstacle_radii(self) -> np.ndarray:
+        """(M,) [m]."""
+        return np.array([o.radius for o in self.obstacles], dtype=float)
+
+    def with_overrides(self, **changes: Any) -> "Scenario":
+        """A re-validated copy with ``section.key`` overrides, e.g.
+        ``{"payload.mass": 2.0}``."""
+        sections: dict[str, dict[str, Any]] = {}
+        for dotted, value in changes.items():
+            section, _, key = dotted.partition(".")
+            sections.setdefault(section, {})[key] = value
+        updated = self
+        for section, values in sections.items():
+            current = getattr(updated, section)
+            updated = replace(updated, **{section: replace(current, **values)})
+        validate(updated)
+        return updated
+
+
+# ---------------------------------------------------------------- parsing
+
+
+def default_scenario_path() -> Path:
+    """The shipped paper scenario (Section IV)."""
+    return Path(str(resources.files("mjsim.scenarios").joinpath("paper.toml")))
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """Read and validate a scenario file (the paper's when ``path`` is None)."""
+    path = Path(path) if path is not None else default_scenario_path()
+    if not path.is_file():
+        raise ScenarioError(f"scenario: file not found: '{path}'")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"scenario: '{path}' is not valid TOML ({err})") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"scenario: '{path}' is not a UTF-8 text file") from None
+    return parse_scenario(raw, source=str(path))
+
+
+def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
+    """Build a :class:`Scenario` from a parsed TOML mapping."""
+    top = _Table(raw, "")
+    name = top.string("name", default=Path(source).stem if source != "<memory>" else "scenario")
+
+    formation = top.table("formation", required=True)
+    positions = formation.points("positions", count=4)
+    form = Formation(positions=positions, altitude=formation.number("altitude", Formation.altitude))
+    formation.finish()
+
+    target = top.table("target", required=True)
+    tgt = Target(
+        position=target.point("position"),
+        standoff_radius=target.number("standoff_radius"),
+    )
+    target.finish()
+
+    obstacles = []
+    for index, entry in enumerate(top.array_of_tables("obstacles")):
+        obstacles.append(
+            Obstacle(
+                center=entry.point("center"),
+                radius=entry.number("radius"),
+                height=entry.number("height", Obstacle.height),
+            )
+        )
+        entry.finish()
+
+    sections = {}
+    for key, cls in (("guidance", Guidance), ("safety", Safety), ("payload", Payload),
+                     ("flight", Flight), ("sim", Sim)):
+        table = top.table(key)
+        sections[key] = table.dataclass(cls)
+        table.finish()
+    top.finish()
+
+    scenario = Scenario(name=name, formation=form, target=tgt, obstacles=tuple(obstacles),
+                        source=source, **sections)
+    validate(scenario)
+    return scenario
+
+
+class _Table:
+    """Strict reader for one TOML table: typed getters, unknown keys rejected."""
+
+    def __init__(self, raw: Any, prefix: str) -> None:
+        if not isinstance(raw, dict):
+            raise ScenarioError(f"{prefix or 'scenario'}: expected a table, got {raw!r}")
+        self.raw = raw
+        self.prefix = prefix
+        self.used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}.{name}" if self.prefix else name
+
+    def _get(self, name: str, default: Any, required: bool) -> Any:
+        self.used.add(name)
+        if name not in self.raw:
+            if required or default is _REQUIRED:
+                raise ScenarioError(f"{self.key(name)}: missing required key")
+            return default
+        return self.raw[name]
+
+    def number(self, name: str, default: Any = None) -> float:
+        value = self._get(name, default, required=default is None)
+        return _as_number(value, self.key(name))
+
+    def string(self, name: str, default: str | None = None) -> str:
+        value = self._get(name, default, required=default is None)
+        if not isinstance(value, str):
+            raise ScenarioError(f"{self.key(name)}: expected a string, got {value!r}")
+        return value
+
+    def point(self, name: str) -> tuple[float, float]:
+        value = self._get(name, None, required=True)
+        return _as_point(value, self.key(name))
+
+    def points(self, name: str, count: int) -> tuple[tuple[float, float], ...]:
+        value = self._get(name, None, required=True)
+        if not isinstance(value, list) or len(value) != count:
+            raise ScenarioError(f"{self.key(name)}: expected {count} [x, y] points, got {value!r}")
+        return tuple(_as_point(p, f"{self.key(name)}[{i}]") for i, p in enumerate(value))
+
+    def table(self, name: str, required: bool = False) -> "_Table":
+        value = self._get(name, {}, required=required)
+        return _Table(value, self.key(name))
+
+    def array_of_tables(self, name: str) -> list["_Table"]:
+        value = self._get(name, [], required=False)
+        if not isinstance(value, list):
+            raise ScenarioError(f"{self.key(name)}: expected an array of tables, got {value!r}")
+        return [_Table(v, f"{self.key(name)}[{i}]") for i, v in enumerate(value)]
+
+    def dataclass(self, cls: type) -> Any:
+        kwargs = {}
+        for f in cls.__dataclass_fields__.values():
+            if f.name not in self.raw:
+                continue
+            if f.type in ("str", str):
+                kwargs[f.name] = self.string(f.name, getattr(cls, f.name))
+            else:
+                kwargs[f.name] = self.number(f.name, getattr(cls, f.name))
+        return cls(**kwargs)
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.raw) - self.used)
+        if unknown:
+            raise ScenarioError(f"{self.key(unknown[0])}: unknown key (value {self.raw[unknown[0]]!r})")
+
+
+_REQUIRED = object()
+
+
+def _as_number(value: Any, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{key}: expected a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ScenarioError(f"{key}: must be finite, got {value!r}")
+    return value
+
+
+def _as_point(value: Any, key: str) -> tuple[float, float]:
+    if not isinstance(value, list) or len(value) != 2:
+        raise ScenarioError(f"{key}: expected an [x, y] pair, got {value!r}")
+    return (_as_number(value[0], f"{key}[0]"), _as_number(value[1], f"{key}[1]"))
+
+
+# ---------------------------------------------------------------- validation
+
+
+def _check(condition: bool, key: str, message: str, value: Any) -> None:
+    if not condition:
+        raise ScenarioError(f"{key}: {message} (got {value!r})")
+
+
+def validate(s: Scenario) -> None:
+    """Raise :class:`ScenarioError` for the first inconsistency found."""
+    _check(bool(s.name.strip()), "name", "must not be empty", s.name)
+    for index, point in enumerate(s.formation.positions + (s.target.position,)):
+        for value in point:
+            _check(math.isfinite(value), "formation.positions" if index < 4 else "target.position",
+                   "must be finite", point)
+    p = s.formation.array
+    _check(s.formation.altitude > 0, "formation.altitude", "must be positive", s.formation.altitude)
+    edges = np.linalg.norm(p[EDGES[:, 0]] - p[EDGES[:, 1]], axis=1)
+    _check(float(edges.min()) > 0, "formation.positions", "UAV positions must be distinct",
+           s.formation.positions)
+    _check(is_convex_ring(p), "formation.positions",
+           "must be a convex ring in ring order (edges 1-2, 2-3, 3-4, 4-1 without crossing)",
+           s.formation.positions)
+    _check(float(edges.max() - edges.min()) <= EDGE_TOLERANCE_M, "formation.positions",
+           f"edge lengths must agree within {EDGE_TOLERANCE_M:g} m, "
+           f"they are {np.round(edges, 9).tolist()}", s.formation.positions)
+    d = s.edge_length
+
+    g = s.guidance
+    for name in ("eta", "beta_T", "beta_c", "w1", "w2", "gamma", "u_max", "control_rate"):
+        _check(getattr(g, name) > 0, f"guidance.{name}", "must be positive", getattr(g, name))
+    _check(g.edge_stabilization >= 0, "guidance.edge_stabilization", "must be >= 0",
+           g.edge_stabilization)
+    _check(g.delta_min > 0, "guidance.delta_min", "must be positive", g.delta_min)
+    _check(g.delta_min < g.delta_max, "guidance.delta_min",
+           f"must be < guidance.delta_max = {g.delta_max!r}", g.delta_min)
+    _check(g.delta_max < 2 * d, "guidance.delta_max", f"must be < 2 d = {2 * d!r} m", g.delta_max)
+    diag13 = float(np.linalg.norm(p[0] - p[2]))
+    _check(g.delta_min < diag13 < g.delta_max, "formation.positions",
+           f"start not in the safe set: |p_13| = {diag13:.6g} m is outside "
+           f"(guidance.delta_min, guidance.delta_max) = ({g.delta_min!r}, {g.delta_max!r})",
+           s.formation.positions)
+
+    _check(s.target.standoff_radius > 0, "target.standoff_radius", "must be positive",
+           s.target.standoff_radius)
+    for index, obstacle in enumerate(s.obstacles):
+        key = f"obstacles[{index}]"
+        _check(obstacle.radius > 0, f"{key}.radius", "must be positive", obstacle.radius)
+        _check(obstacle.height > 0, f"{key}.height", "must be positive", obstacle.height)
+        clearance = signed_distance_to_polygon(p, np.array(obstacle.center)) - obstacle.radius
+        _check(clearance > 0, f"{key}",
+               f"start not in the safe set: the payload polygon is {clearance:.6g} m from "
+               f"the obstacle (center {list(obstacle.center)}, radius {obstacle.radius})",
+               obstacle.center)
+        gap = math.dist(obstacle.center, s.target.position) - obstacle.radius
+        _check(gap > 0, f"{key}", f"target.position {list(s.target.position)} lies inside "
+               "this obstacle", obstacle.center)
+
+    sf = s.safety
+    _check(sf.obstacle_margin >= 0, "safety.obstacle_margin", "must be >= 0", sf.obstacle_margin)
+    _check(sf.vehicle_radius >= 0, "safety.vehicle_radius", "must be >= 0", sf.vehicle_radius)
+    _check(s.payload.mass >= 0, "payload.mass", "must be >= 0", s.payload.mass)
+
+    f = s.flight
+    _check(f.compensation in COMPENSATION_MODES, "flight.compensation",
+           f"must be one of {', '.join(COMPENSATION_MODES)}", f.compensation)
+    for name in ("velocity_gain", "altitude_kp", "altitude_kd", "attitude_kp", "attitude_kd",
+                 "yaw_kp", "yaw_kd", "max_tilt"):
+        _check(getattr(f, name) > 0, f"flight.{name}", "must be positive", getattr(f, name))
+    _check(f.max_tilt < math.pi / 2, "flight.max_tilt", "must be < pi/2 rad", f.max_tilt)
+
+    sim = s.sim
+    for name in ("duration", "timestep", "deadlock_time", "deadlock_speed"):
+        _check(getattr(sim, name) > 0, f"sim.{name}", "must be positive", getattr(sim, name))
+    _check(sim.timestep <= 0.002, "sim.timestep", "must be <= 0.002 s", sim.timestep)
+    ratio = 1.0 / (g.control_rate * sim.timestep)
+    _check(abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1, "guidance.control_rate",
+           f"control period 1/{g.control_rate!r} s must be a whole multiple of "
+           f"sim.timestep = {sim.timestep!r} s", g.control_rate)
+
