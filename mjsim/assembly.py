@@ -44,11 +44,14 @@ BOOM_RADIUS = 0.015
 """Outer radius of a boom tube [m] (30 mm carbon tube)."""
 
 PAYLOAD_MASS_FLOOR = 0.02
-"""Smallest total payload mass that is simulated [kg]; 0 maps to this.
+"""Smallest total ring mass that is simulated [kg] (5 g per boom); 0 maps to this.
 
-5 g per boom. Lighter booms still compile, but the boom's transverse inertia
-about its ball joint (m d^2 / 3) then falls below the joint armature and the
-loop-closure rows become dominated by numerical regularization; see README.
+MuJoCo regularizes each constraint row in proportion to its diagonal of
+J M^-1 J^T. A boom's rows carry 3 / m_boom from its swing about the ball joint,
+so for very light booms the regularization swamps the part of the row that
+holds the vehicles d apart and the ring stretches: in the semi-flexible shear
+test (README) the worst edge error is 3.5e-6 m at this floor, 1.2e-5 m at
+5 g total and 6.5e-5 m at 1 g, growing as 1 / m.
 """
 
 BALL_DAMPING = 2e-3
@@ -56,16 +59,16 @@ BALL_DAMPING = 2e-3
 otherwise undamped spin of a boom about its own axis."""
 
 BALL_ARMATURE = 1e-5
-"""Armature of each boom's ball joint [kg m^2]. Keeps the spin about the boom
-axis (inertia m r^2, tiny for light booms) well conditioned."""
+"""Armature of each boom's ball joint [kg m^2]. Bounds the effective inertia of
+a boom's spin about its own axis (m r^2 = 1.1e-6 kg m^2 at the mass floor)."""
 
-CONNECT_SOLREF = (0.004, 1.0)
+CONNECT_SOLREF = (0.003, 1.0)
 """solref (time constant [s], damping ratio) of the loop-closure ``connect``s.
-Stiffer than MuJoCo's default 0.02 s so the steady sag under the booms' weight
-stays well below 0.1 mm; >= 2 physics steps for the largest allowed dt."""
+Stiffer than MuJoCo's default 0.02 s (which lets a 1 kg ring sag ~0.4 mm);
+3 physics steps at dt = 1 ms. MuJoCo's refsafe raises it to 2 dt for larger dt."""
 
-CONNECT_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
-"""solimp of the loop-closure ``connect``s (impedance near 1 = hard)."""
+CONNECT_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
+"""solimp of the loop-closure ``connect``s: impedance 0.99..0.999 (hard)."""
 
 DIAGONAL = (1, 3)
 """Zero-based UAV indices joined by the compliant diagonal (UAVs 2 and 4)."""
@@ -318,8 +321,6 @@ def _set_options(root: mjcf.RootElement, scenario: Scenario) -> None:
     root.option.integrator = "implicitfast"
     root.option.gravity = [0.0, 0.0, -GRAVITY]
     root.option.solver = "Newton"
-    root.option.iterations = 50
-    root.option.tolerance = 1e-10
     root.visual.headlight.ambient = [0.35, 0.35, 0.35]
     root.visual.headlight.diffuse = [0.6, 0.6, 0.6]
     root.visual.headlight.specular = [0.0, 0.0, 0.0]

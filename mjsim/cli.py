@@ -1,0 +1,170 @@
+"""The ``mjsim`` command line. Parsing and dispatch only; work lives elsewhere.
+
+Exit status: 0 success, 2 bad input, 3 unsafe result (collision or negative
+clearance), 4 deadlock or not converged, 5 simulation unstable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+EXIT_OK, EXIT_INPUT, EXIT_UNSAFE, EXIT_STUCK, EXIT_UNSTABLE = 0, 2, 3, 4, 5
+
+
+class InputError(Exception):
+    """A bad command-line option; the message is one line naming the option."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage block
+        raise InputError(message)
+
+
+def _positive_float(option: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
+        if not (value > 0 and value < float("inf")):
+            raise argparse.ArgumentTypeError("must be a positive finite number, "
+                                             f"got {text!r}")
+        return value
+    return parse
+
+
+def _non_negative_float(option: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
+        if not (value >= 0 and value < float("inf")):
+            raise argparse.ArgumentTypeError("must be a finite number >= 0, "
+                                             f"got {text!r}")
+        return value
+    return parse
+
+
+def writable_dir(path: Path, option: str = "--out") -> Path:
+    """Create ``path`` if needed and prove it is writable, or raise InputError."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-"):
+            pass
+    except OSError as err:
+        raise InputError(f"{option}: cannot write to '{path}' ({err.strerror or err})") from None
+    return path
+
+
+def _scenario(args: argparse.Namespace, overrides: dict[str, Any] | None = None):
+    from mjsim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    changes = {k: v for k, v in (overrides or {}).items() if v is not None}
+    return scenario.with_overrides(**changes) if changes else scenario
+
+
+# ------------------------------------------------------------------ commands
+
+
+def cmd_kinematic(args: argparse.Namespace) -> int:
+    from mjsim.jobs import kinematic_job
+
+    scenario = _scenario(args, {"sim.duration": args.duration})
+    out = writable_dir(Path(args.out))
+    metrics = kinematic_job(scenario, out)
+    return _exit_status(metrics, allow_unsafe=args.allow_unsafe)
+
+
+def cmd_model(args: argparse.Namespace) -> int:
+    from mjsim.assembly import export_scene
+
+    scenario = _scenario(args, {"payload.mass": args.payload_mass})
+    out = Path(args.out)
+    writable_dir(out.parent if str(out.parent) else Path("."))
+    export_scene(scenario, out)
+    print(f"wrote {out} (open with: python -m mujoco.viewer --mjcf {out})")
+    return EXIT_OK
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from mjsim.bench import run_bench
+
+    scenario = _scenario(args)
+    out = writable_dir(Path(args.out))
+    run_bench(scenario, out, physics=not args.no_physics)
+    return EXIT_OK
+
+
+def _exit_status(metrics: dict[str, Any], allow_unsafe: bool) -> int:
+    from mjsim.metrics import is_safe
+
+    if metrics.get("unstable"):
+        return EXIT_UNSTABLE
+    if not is_safe(metrics) and not allow_unsafe:
+        print("error: safety violated (collision or negative obstacle clearance); "
+              "pass --allow-unsafe to accept", file=sys.stderr)
+        return EXIT_UNSAFE
+    if metrics["deadlock"] or not metrics["converged"]:
+        reason = "deadlock" if metrics["deadlock"] else "did not reach the standoff circle"
+        print(f"error: run not successful: {reason}", file=sys.stderr)
+        return EXIT_STUCK
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------ parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="mjsim", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def scenario_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("scenario", nargs="?", default=None,
+                       help="scenario TOML (default: the paper's Section IV)")
+
+    p = sub.add_parser("kinematic", help="fly the kinematic model (eq. (1)) and write figures")
+    scenario_arg(p)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--duration", type=_positive_float("--duration"), help="simulated time [s]")
+    p.add_argument("--allow-unsafe", action="store_true",
+                   help="exit 0 even if a clearance is negative")
+    p.set_defaults(func=cmd_kinematic)
+
+    p = sub.add_parser("model", help="export the assembled MJCF scene")
+    scenario_arg(p)
+    p.add_argument("--out", required=True, help="scene XML path")
+    p.add_argument("--payload-mass", type=_non_negative_float("--payload-mass"),
+                   help="total payload mass [kg]")
+    p.set_defaults(func=cmd_model)
+
+    p = sub.add_parser("bench", help="benchmark the controller and the physics runner")
+    scenario_arg(p)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--no-physics", action="store_true", help="skip the physics benchmarks")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from mjsim.scenario import ScenarioError
+
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.func(args))
+    except (InputError, ScenarioError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

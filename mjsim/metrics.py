@@ -1,0 +1,163 @@
+"""RunLog -> metrics.json: one implementation for kinematic and physics runs.
+
+Every key is in SI units; the names are the public contract (see README).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from controllers.geometry import EDGES
+from mjsim.runlog import RunLog
+from mjsim.scenario import Scenario
+
+CONVERGENCE_TOL_M = 0.1
+"""Final centroid and standoff errors below this count as converged [m]."""
+
+
+def signed_distances(p: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Signed distance from each centre to the filled polygon at every sample.
+
+    Args:
+        p: (T, 4, 2) [m]. centers: (M, 2) [m].
+    Returns:
+        (T, M) [m]; negative when the centre lies inside the polygon.
+    """
+    a = p[:, EDGES[:, 0], :]  # (T, 4, 2)
+    ab = p[:, EDGES[:, 1], :] - a
+    ac = centers[None, :, None, :] - a[:, None, :, :]  # (T, M, 4, 2)
+    t = np.clip((ac * ab[:, None]).sum(-1) / (ab * ab).sum(-1)[:, None, :], 0.0, 1.0)
+    offset = t[..., None] * ab[:, None] - ac
+    boundary = np.sqrt((offset * offset).sum(-1)).min(axis=2)  # (T, M)
+    cross = ab[:, None, :, 0] * ac[..., 1] - ab[:, None, :, 1] * ac[..., 0]  # (T, M, 4)
+    inside = np.all(cross > 0, axis=2) | np.all(cross < 0, axis=2)
+    return np.where(inside, -boundary, boundary)
+
+
+def obstacle_clearances(p: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """Polygon-obstacle clearance (signed distance minus radius), (T, M) [m]."""
+    if not scenario.obstacles:
+        return np.zeros((p.shape[0], 0))
+    return signed_distances(p, scenario.obstacle_centers) - scenario.obstacle_radii[None, :]
+
+
+def detect_deadlock(t: np.ndarray, speed: np.ndarray, converged: np.ndarray,
+                    hold_time: float, speed_tol: float) -> float | None:
+    """First time the formation has been at rest, unconverged, for ``hold_time``.
+
+    Args:
+        t: (T,) [s]. speed: largest UAV speed per sample, (T,) [m/s].
+        converged: whether the standoff goal is met per sample, (T,).
+    Returns:
+        The detection time [s], or None.
+    """
+    stuck = (speed < speed_tol) & ~converged
+    start = None
+    for k in range(t.size):
+        if not stuck[k]:
+            start = None
+            continue
+        if start is None:
+            start = t[k]
+        if t[k] - start >= hold_time:
+            return float(t[k])
+    return None
+
+
+def standoff_state(p: np.ndarray, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid-target distance (T,) and largest | |p_k - p_T| - R | (T,) [m]."""
+    target = np.array(scenario.target.position)
+    centroid_err = np.linalg.norm(p.mean(axis=1) - target, axis=1)
+    standoff_err = np.abs(np.linalg.norm(p - target, axis=2)
+                          - scenario.target.standoff_radius).max(axis=1)
+    return centroid_err, standoff_err
+
+
+def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
+    """The metrics.json payload for one run (kinematic or physics)."""
+    p = log.p
+    d = scenario.edge_length
+    g = scenario.guidance
+    target = np.array(scenario.target.position)
+    xy_edges = np.linalg.norm(p[:, EDGES[:, 0]] - p[:, EDGES[:, 1]], axis=2)
+    diag13 = np.linalg.norm(p[:, 0] - p[:, 2], axis=1)
+    diag24 = np.linalg.norm(p[:, 1] - p[:, 3], axis=1)
+    clearance = obstacle_clearances(p, scenario)
+    centroid_err, standoff_err = standoff_state(p, scenario)
+    converged = (centroid_err < CONVERGENCE_TOL_M) & (standoff_err < CONVERGENCE_TOL_M)
+
+    if "velocity" in log.extra:  # physics: measured hardpoint velocity (T, 4, 3)
+        speed = np.linalg.norm(log.extra["velocity"][..., :2], axis=2).max(axis=1)
+    else:
+        speed = np.linalg.norm(log.u, axis=2).max(axis=1)
+    deadlock_at = detect_deadlock(log.t, speed, converged, scenario.sim.deadlock_time,
+                                  scenario.sim.deadlock_speed)
+
+    if "hardpoints" in log.extra:  # physics: boom anchors in 3-D (T, 4, 3)
+        h = log.extra["hardpoints"]
+        edge_drift = np.abs(np.linalg.norm(h[:, EDGES[:, 0]] - h[:, EDGES[:, 1]], axis=2) - d)
+    else:
+        edge_drift = np.abs(xy_edges - d)
+
+    final = p[-1]
+    metrics: dict[str, Any] = {
+        "mode": log.mode,
+        "scenario": scenario.name,
+        "duration_s": float(log.t[-1]),
+        "wall_time_s": float(log.wall_time_s),
+        "edge_length_drift_max_m": float(edge_drift.max()),
+        "edge_length_drift_rms_m": float(np.sqrt(np.mean(edge_drift ** 2))),
+        "edge_length_drift_xy_max_m": float(np.abs(xy_edges - d).max()),
+        "diag13_min_m": float(diag13.min()),
+        "diag13_max_m": float(diag13.max()),
+        "diag24_min_m": float(diag24.min()),
+        "diag24_max_m": float(diag24.max()),
+        "obstacle_clearance_min_m": [float(v) for v in clearance.min(axis=0)],
+        "control_inf_norm_max_mps": float(np.abs(log.u).max()),
+        "final_centroid_m": [float(v) for v in final.mean(axis=0)],
+        "final_target_distance_m": [float(v) for v in np.linalg.norm(final - target, axis=1)],
+        "final_centroid_error_m": float(centroid_err[-1]),
+        "final_standoff_error_m": float(standoff_err[-1]),
+        "qp_failures": log.qp_failures,
+        "deadlock": deadlock_at is not None,
+        "deadlock_time_s": deadlock_at,
+        "shape_in_bounds": bool(diag13.min() >= g.delta_min and diag13.max() <= g.delta_max),
+        "converged": bool(converged[-1]),
+    }
+    if "edge_projection_m" in log.extra:
+        metrics["edge_projection_max_m"] = float(log.extra["edge_projection_m"].max())
+    return metrics
+
+
+def is_safe(metrics: dict[str, Any]) -> bool:
+    """No collision and every obstacle clearance > 0."""
+    return metrics.get("collisions", 0) == 0 and all(
+        c > 0 for c in metrics["obstacle_clearance_min_m"])
+
+
+def summary_lines(metrics: dict[str, Any]) -> list[str]:
+    """A short human-readable summary for stdout."""
+    clear = ", ".join(f"{c:+.3f}" for c in metrics["obstacle_clearance_min_m"]) or "none"
+    lines = [
+        f"{metrics['mode']} run '{metrics['scenario']}': {metrics['duration_s']:.1f} s simulated "
+        f"in {metrics['wall_time_s']:.2f} s",
+        f"  obstacle clearance min [m]: {clear}",
+        f"  diag13 [m]: {metrics['diag13_min_m']:.3f} .. {metrics['diag13_max_m']:.3f}; "
+        f"edge drift max: {metrics['edge_length_drift_max_m']:.2e} m",
+        f"  |u|_inf max: {metrics['control_inf_norm_max_mps']:.6f} m/s; "
+        f"QP failures: {metrics['qp_failures']}",
+        f"  final centroid error: {metrics['final_centroid_error_m']:.3f} m; "
+        f"standoff error: {metrics['final_standoff_error_m']:.3f} m",
+    ]
+    if "collisions" in metrics:
+        lines.append(
+            f"  collisions: {metrics['collisions']}; tracking error rms: "
+            f"{metrics['tracking_error_rms_mps']:.3f} m/s; deviation from kinematic: "
+            f"{metrics['deviation_from_kinematic_max_m']:.3f} m; rotor saturation: "
+            f"{100 * metrics['rotor_saturation_fraction']:.2f} %")
+    if metrics["deadlock"]:
+        lines.append(f"  DEADLOCK: formation at rest short of the standoff circle "
+                     f"(detected at t = {metrics['deadlock_time_s']:.1f} s)")
+    return lines

@@ -1,0 +1,440 @@
+"""The MJCF plant: single quadrotor, assembled four-UAV scene, read-back check.
+
+Each test compares the simulation against a number computed independently
+(from QuadrotorParams, the scenario geometry, or Newton's laws) and states why
+its tolerance is what it is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from controllers.vehicle import GRAVITY, QuadrotorParams
+from mjsim import assembly
+from mjsim.assembly import (
+    ModelMismatchError,
+    SceneIds,
+    check_model_matches,
+    compile_scene,
+    count_obstacle_contacts,
+    export_scene,
+    hardpoint_positions,
+    loop_closure_errors,
+    read_vehicle_params,
+)
+from mjsim.scenario import Scenario, load_scenario
+
+MODEL_DIR = assembly.QUADROTOR_XML.parent
+PARAMS = QuadrotorParams()
+HEAVIEST_PAYLOAD = 4.8  # [kg] total, 1.2 kg per vehicle: the top of the payload sweep
+
+# Round-off only: quantities that the model stores exactly as configured, or
+# that involve a handful of double-precision operations on O(1) numbers.
+EXACT = 1e-9
+
+
+# ---------------------------------------------------------------- helpers
+
+
+@pytest.fixture(scope="module")
+def paper() -> Scenario:
+    return load_scenario()
+
+
+@pytest.fixture(scope="module")
+def paper_model(paper: Scenario) -> tuple[mujoco.MjModel, SceneIds]:
+    return compile_scene(paper)
+
+
+def assert_no_warnings(data: mujoco.MjData) -> None:
+    counts = {mujoco.mjtWarning(i).name: int(w.number) for i, w in enumerate(data.warning)}
+    assert not any(counts.values()), f"MuJoCo warnings: { {k: v for k, v in counts.items() if v} }"
+
+
+def allocation_inverse(params: QuadrotorParams) -> np.ndarray:
+    """Inverse of [total thrust; tau_x; tau_y; tau_z] = B T for rotor thrusts T,
+    built from the rotor geometry and spin convention (tau_z = -spin c T)."""
+    xy = params.rotor_positions
+    spin = np.array(params.spin_directions, dtype=float)
+    b = np.vstack([np.ones(4), xy[:, 1], -xy[:, 0], -spin * params.yaw_moment_coefficient])
+    return np.linalg.inv(b)
+
+
+def level_hold(data: mujoco.MjData, ids: SceneIds, base_thrust: float,
+               b_inv: np.ndarray) -> None:
+    """Test-only attitude PD (kp 900 1/s^2, kd 60 1/s) on top of a constant
+    per-rotor thrust. Each vehicle in the ring is an inverted pendulum about
+    its hardpoint (growth rate ~10 1/s), so an open-loop hover tips over in
+    about a second; this loop only keeps the bodies level."""
+    inertia = np.array(PARAMS.inertia)
+    for k in range(4):
+        q = data.qpos[ids.qpos_adr[k] + 3: ids.qpos_adr[k] + 7]
+        tilt = 2.0 * q[1:] * np.sign(q[0])  # small-angle rotation vector [rad]
+        omega = data.qvel[ids.qvel_adr[k] + 3: ids.qvel_adr[k] + 6]
+        torque = -inertia * (900.0 * tilt + 60.0 * omega)
+        data.ctrl[ids.actuators[k]] = base_thrust + b_inv @ np.r_[0.0, torque]
+
+
+def free_dynamics(model: mujoco.MjModel) -> None:
+    """Gravity and contacts off (in place)."""
+    model.opt.gravity[:] = 0.0
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+
+
+def consistent_boom_velocities(model: mujoco.MjModel, data: mujoco.MjData,
+                               ids: SceneIds) -> None:
+    """Set the booms' ball-joint velocities so that the loop-closure constraints
+    have zero velocity error for the given vehicle velocities (least squares:
+    no spin about the boom axes)."""
+    mujoco.mj_forward(model, data)
+    rows = data.efc_type[: data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+    jac = data.efc_J[: data.nefc * model.nv].reshape(data.nefc, model.nv)[rows]
+    dofs = np.concatenate([model.jnt_dofadr[j] + np.arange(3) for j in ids.boom_joints])
+    qvel = data.qvel.copy()
+    qvel[dofs] = 0.0
+    data.qvel[dofs] = -np.linalg.pinv(jac[:, dofs]) @ (jac @ qvel)
+    mujoco.mj_forward(model, data)
+
+
+def ring_edges_3d(data: mujoco.MjData, ids: SceneIds) -> np.ndarray:
+    p = hardpoint_positions(data, ids)
+    return np.linalg.norm(p[ids.edges[:, 0]] - p[ids.edges[:, 1]], axis=1)
+
+
+def sheared_scenario(paper: Scenario, d24: float) -> Scenario:
+    """The paper's ring as a rhombus of the same side d with diagonal 2-4 = d24."""
+    d = paper.edge_length
+    p = paper.formation.array
+    centre = p.mean(axis=0)
+    u24 = (p[3] - p[1]) / np.linalg.norm(p[3] - p[1])
+    u13 = (p[2] - p[0]) / np.linalg.norm(p[2] - p[0])
+    half13 = math.sqrt(d * d - (d24 / 2) ** 2)
+    ring = [centre - half13 * u13, centre - d24 / 2 * u24, centre + half13 * u13,
+            centre + d24 / 2 * u24]
+    return paper.with_overrides(**{"formation.positions": tuple(tuple(map(float, q)) for q in ring)})
+
+
+# ---------------------------------------------------------------- compile and step
+
+
+@pytest.mark.parametrize("file_name", ["quadrotor.xml", "scene.xml"])
+def test_standalone_models_step_without_warnings(file_name: str) -> None:
+    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / file_name))
+    data = mujoco.MjData(model)
+    # Zero thrust: free fall (quadrotor.xml) or a crash onto the floor (scene.xml).
+    while data.time < 2.0:
+        mujoco.mj_step(model, data)
+    assert_no_warnings(data)
+    assert np.all(np.isfinite(data.qpos))
+
+
+def test_assembled_scene_steps_without_warnings(paper_model) -> None:
+    model, ids = paper_model
+    data = mujoco.MjData(model)
+    # Zero thrust: the whole ring falls 1.5 m onto the floor and lands.
+    while data.time < 2.0:
+        mujoco.mj_step(model, data)
+    assert_no_warnings(data)
+    assert data.ncon > 0  # it did land
+    assert model.opt.timestep <= 1e-3
+    assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+
+
+def test_exported_scene_loads_and_matches(paper: Scenario, paper_model, tmp_path: Path) -> None:
+    model, _ = paper_model
+    out = export_scene(paper, tmp_path / "paper" / "scene.xml")
+    loaded = mujoco.MjModel.from_xml_path(str(out))
+    assert (loaded.nq, loaded.nv, loaded.nu, loaded.neq, loaded.ntendon) == (
+        model.nq, model.nv, model.nu, model.neq, model.ntendon)
+    # Same numbers survive the XML round trip (dm_control writes 17 digits).
+    np.testing.assert_allclose(loaded.body_mass, model.body_mass, rtol=0, atol=EXACT)
+    data = mujoco.MjData(loaded)
+    for _ in range(200):
+        mujoco.mj_step(loaded, data)
+    assert_no_warnings(data)
+
+
+def test_deterministic(paper_model) -> None:
+    model, _ = paper_model
+    runs = []
+    for _ in range(2):
+        data = mujoco.MjData(model)
+        mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
+        for _ in range(300):
+            mujoco.mj_step(model, data)
+        runs.append(data.qpos.copy())
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+# ---------------------------------------------------------------- masses and thrust
+
+
+@pytest.mark.parametrize("payload, expected", [
+    (0.0, assembly.PAYLOAD_MASS_FLOOR),
+    (1.0, 1.0),
+    (HEAVIEST_PAYLOAD, HEAVIEST_PAYLOAD),
+])
+def test_total_mass(paper: Scenario, payload: float, expected: float) -> None:
+    model, ids = compile_scene(paper, payload_mass=payload)
+    # Masses are stored as given; the sum of 13 numbers is exact to round-off.
+    assert abs(model.body_mass.sum() - (4 * PARAMS.mass + expected)) < EXACT
+    np.testing.assert_allclose(model.body_mass[ids.boom_bodies], expected / 4, rtol=0, atol=EXACT)
+    vehicles = read_vehicle_params(model, ids)
+    np.testing.assert_allclose([v.mass for v in vehicles], PARAMS.mass, rtol=0, atol=EXACT)
+
+
+def test_thrust_to_weight_at_heaviest_payload(paper: Scenario) -> None:
+    model, ids = compile_scene(paper, payload_mass=HEAVIEST_PAYLOAD)
+    max_thrust = model.actuator_ctrlrange[ids.actuators[0], 1].sum()
+    carried = read_vehicle_params(model, ids)[0].mass + HEAVIEST_PAYLOAD / 4
+    assert max_thrust / (carried * GRAVITY) >= 2.0
+
+
+def test_boom_inertia_is_a_thin_walled_tube(paper: Scenario) -> None:
+    model, ids = compile_scene(paper, payload_mass=2.0)
+    m, r, d = 0.5, assembly.BOOM_RADIUS, paper.edge_length
+    expected = [m * r * r, m * (r * r / 2 + d * d / 12), m * (r * r / 2 + d * d / 12)]
+    for b in ids.boom_bodies:
+        np.testing.assert_allclose(np.sort(model.body_inertia[b]), np.sort(expected), rtol=EXACT)
+        np.testing.assert_allclose(model.body_ipos[b], [d / 2, 0, 0], atol=EXACT)
+
+
+# ---------------------------------------------------------------- single vehicle
+
+
+def test_hover_keyframe_holds_single_quadrotor() -> None:
+    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / "scene.xml"))
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
+    np.testing.assert_allclose(data.ctrl, PARAMS.mass * GRAVITY / 4, rtol=EXACT)
+    z0 = data.qpos[2]
+    while data.time < 1.0:
+        mujoco.mj_step(model, data)
+    # Thrust balances weight exactly, so any drift is round-off; 1 mm is the spec.
+    assert abs(data.qpos[2] - z0) < 1e-3
+    assert_no_warnings(data)
+
+
+def test_yaw_sign_and_angular_acceleration() -> None:
+    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / "scene.xml"))
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
+    spin = np.array(PARAMS.spin_directions)
+    delta = 0.5  # [N] more on the CCW (spin +1) rotors, less on the CW ones
+    thrust = PARAMS.mass * GRAVITY / 4 + delta * spin
+    data.ctrl[:] = thrust
+    tau_z = float(-np.sum(spin * PARAMS.yaw_moment_coefficient * thrust))  # = -4 c delta
+    assert tau_z < 0
+    alpha = tau_z / PARAMS.inertia[2]
+
+    mujoco.mj_forward(model, data)
+    # At rest and level there is no gyroscopic or gravity torque, so qacc is
+    # tau / I to round-off. The freejoint's angular dofs are in the body frame.
+    np.testing.assert_allclose(data.qacc[3:6], [0.0, 0.0, alpha], rtol=EXACT, atol=EXACT)
+    while data.time < 0.5 - 1e-12:
+        mujoco.mj_step(model, data)
+    yaw_rate = data.qvel[5]
+    assert yaw_rate < 0  # clockwise seen from above
+    # Constant torque about a principal axis: w = alpha t exactly; 1e-6 covers
+    # the accumulated round-off of 500 steps.
+    np.testing.assert_allclose(yaw_rate, alpha * data.time, rtol=1e-6)
+    np.testing.assert_allclose(data.qvel[3:5], 0.0, atol=1e-9)
+
+
+# ---------------------------------------------------------------- ring geometry
+
+
+def test_booms_at_build_time(paper: Scenario, paper_model) -> None:
+    model, ids = paper_model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    d = paper.edge_length
+    hp = hardpoint_positions(data, ids)
+    i, j = ids.edges[:, 0], ids.edges[:, 1]
+    # Hardpoints at the scenario's xy and altitude.
+    np.testing.assert_allclose(hp[:, :2], paper.formation.array, atol=EXACT)
+    np.testing.assert_allclose(hp[:, 2], paper.formation.altitude, atol=EXACT)
+    # Capsule length, joint anchor at hardpoint i, tip on hardpoint j.
+    np.testing.assert_allclose(2 * model.geom_size[ids.boom_geoms, 1], d, atol=EXACT)
+    np.testing.assert_allclose(data.xanchor[ids.boom_joints], hp[i], atol=EXACT)
+    tips = data.site_xpos[ids.boom_tip_sites]
+    np.testing.assert_allclose(np.linalg.norm(tips - hp[i], axis=1), d, atol=EXACT)
+    np.testing.assert_allclose(tips, hp[j], atol=EXACT)
+    np.testing.assert_allclose(loop_closure_errors(model, data, ids), 0.0, atol=EXACT)
+    # The connects join exactly those sites.
+    assert np.all(model.eq_type[ids.connects] == mujoco.mjtEq.mjEQ_CONNECT)
+    assert np.all(model.eq_objtype[ids.connects] == mujoco.mjtObj.mjOBJ_SITE)
+    np.testing.assert_array_equal(model.eq_obj1id[ids.connects], ids.boom_tip_sites)
+    np.testing.assert_array_equal(model.eq_obj2id[ids.connects], ids.hardpoint_sites[j])
+
+
+@pytest.mark.parametrize("payload", [0.0, 1.0, HEAVIEST_PAYLOAD])
+def test_loop_closure_in_hover(paper: Scenario, payload: float) -> None:
+    model, ids = compile_scene(paper, payload_mass=payload)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
+    share = PARAMS.mass + assembly.effective_payload_mass(payload) / 4  # [kg] per vehicle
+    base = share * GRAVITY / 4
+    np.testing.assert_allclose(data.ctrl, base, rtol=EXACT)  # the scene's hover key
+    b_inv = allocation_inverse(PARAMS)
+    mujoco.mj_forward(model, data)
+    start = hardpoint_positions(data, ids)
+    worst = 0.0
+    while data.time < 2.0:
+        level_hold(data, ids, base, b_inv)
+        mujoco.mj_step(model, data)
+        worst = max(worst, float(loop_closure_errors(model, data, ids).max()))
+    assert_no_warnings(data)
+    assert worst <= 1e-4  # spec; measured ~7e-6 m at 4.8 kg (soft-constraint sag)
+    # Weight share balances exactly, so the ring stays put (1 mm is generous).
+    assert np.abs(hardpoint_positions(data, ids) - start).max() < 1e-3
+
+
+def test_diagonal_tendon_restores_a_compressed_diagonal(paper: Scenario) -> None:
+    d = paper.edge_length
+    model, ids = compile_scene(sheared_scenario(paper, d24=2.4))
+    t = ids.diagonal_tendon
+    assert model.tendon_stiffness[t] == assembly.DIAGONAL_STIFFNESS
+    assert model.tendon_damping[t] == assembly.DIAGONAL_DAMPING
+    np.testing.assert_allclose(model.tendon_lengthspring[t], d * math.sqrt(2), atol=EXACT)
+    # End stops: rhombus identity d13^2 + d24^2 = 4 d^2 at the delta bounds.
+    g = paper.guidance
+    low, high = model.tendon_range[t]
+    assert model.tendon_limited[t]
+    assert low <= math.sqrt(4 * d * d - g.delta_max**2) and high >= math.sqrt(4 * d * d - g.delta_min**2)
+    assert high <= 2 * d
+
+    free_dynamics(model)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    length = data.ten_length[t]
+    np.testing.assert_allclose(length, 2.4, atol=EXACT)
+    hp = hardpoint_positions(data, ids)
+    a, b = assembly.DIAGONAL
+    outward = (hp[a] - hp[b]) / np.linalg.norm(hp[a] - hp[b])
+    # Hooke's law on UAV 2's translational dofs: k (L0 - L) along 4 -> 2.
+    push = assembly.DIAGONAL_STIFFNESS * (d * math.sqrt(2) - length)
+    adr = ids.qvel_adr[a]
+    np.testing.assert_allclose(data.qfrc_passive[adr:adr + 3], push * outward, atol=EXACT)
+    assert push > 0
+    while data.time < 0.5:
+        mujoco.mj_step(model, data)
+    assert data.ten_length[t] > length + 0.01  # 0.5 s of ~1 N on ~1.5 kg: ~0.1 m
+    assert_no_warnings(data)
+
+
+def test_ring_is_semi_flexible(paper: Scenario) -> None:
+    model, ids = compile_scene(paper)
+    free_dynamics(model)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    hp = hardpoint_positions(data, ids)
+    u24 = (hp[1] - hp[3]) / np.linalg.norm(hp[1] - hp[3])
+    u13 = (hp[0] - hp[2]) / np.linalg.norm(hp[0] - hp[2])
+    speed = 0.5  # [m/s]
+    # UAVs 2 and 4 fly apart along their diagonal. With rigid edges that forces
+    # 1 and 3 together along theirs (d13 d13' + d24 d24' = 0, and d13 = d24),
+    # so they get the matching velocity; the booms get the rates that keep the
+    # loop closed. An initial condition only, no applied forces afterwards.
+    for k, v in enumerate([-speed * u13, speed * u24, speed * u13, -speed * u24]):
+        data.qvel[ids.qvel_adr[k]: ids.qvel_adr[k] + 3] = v
+    consistent_boom_velocities(model, data, ids)
+    d24_start = data.ten_length[ids.diagonal_tendon]
+    worst_edge = 0.0
+    while data.time < 0.5:
+        mujoco.mj_step(model, data)
+        worst_edge = max(worst_edge, float(np.abs(ring_edges_3d(data, ids) - paper.edge_length).max()))
+    change = data.ten_length[ids.diagonal_tendon] - d24_start
+    assert change > 0.1  # ~1 m/s opening rate, slowed by the spring: ~0.3 m
+    # Spec 1e-3 m; measured ~1e-6 m. The booms are rigid to solver accuracy.
+    assert worst_edge < 1e-3
+    assert_no_warnings(data)
+
+
+# ---------------------------------------------------------------- collisions and cameras
+
+
+def test_collision_filtering(paper_model) -> None:
+    model, ids = paper_model
+    airframe = np.concatenate([ids.vehicle_geoms.ravel(), ids.boom_geoms])
+    environment = np.r_[ids.obstacle_geoms, ids.floor_geom]
+
+    def can_touch(g1: int, g2: int) -> bool:  # MuJoCo's contype/conaffinity rule
+        return bool((model.geom_contype[g1] & model.geom_conaffinity[g2])
+                    or (model.geom_contype[g2] & model.geom_conaffinity[g1]))
+
+    assert ids.vehicle_geoms.shape == (4, 6)  # hull, mount, 4 rotor discs
+    assert not any(can_touch(a, b) for a in airframe for b in airframe)
+    assert all(can_touch(a, e) for a in airframe for e in environment)
+    # Everything else (visual geoms, markers) touches nothing.
+    others = np.setdiff1d(np.arange(model.ngeom), np.r_[airframe, environment])
+    assert np.all(model.geom_contype[others] == 0) and np.all(model.geom_conaffinity[others] == 0)
+
+
+def test_obstacle_contact_is_counted(paper: Scenario, paper_model) -> None:
+    model, ids = paper_model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    assert count_obstacle_contacts(model, data, ids) == 0
+    # Teleport UAV 1 onto the first obstacle's axis at flight height.
+    adr = ids.qpos_adr[0]
+    data.qpos[adr:adr + 2] = paper.obstacles[0].center
+    mujoco.mj_forward(model, data)
+    assert count_obstacle_contacts(model, data, ids) > 0
+
+
+def test_top_camera_sees_the_scenario(paper: Scenario, paper_model) -> None:
+    model, _ = paper_model
+    cam = model.camera("top").id
+    pos = model.cam_pos[cam]
+    tan_half = math.tan(math.radians(model.cam_fovy[cam]) / 2)
+    half_y = pos[2] * tan_half
+    half_x = half_y * 4 / 3  # a 4:3 frame
+    points = [*paper.formation.positions, paper.target.position,
+              *[o.center for o in paper.obstacles]]
+    for x, y in points:
+        assert abs(x - pos[0]) < half_x and abs(y - pos[1]) < half_y
+    assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "chase") >= 0
+
+
+# ---------------------------------------------------------------- read-back
+
+
+def test_readback_matches_nominal(paper_model) -> None:
+    model, ids = paper_model
+    for vehicle in read_vehicle_params(model, ids):
+        for name in ("mass", "arm_length", "rotor_max_thrust", "yaw_moment_coefficient",
+                     "rotor_radius", "hardpoint_offset"):
+            assert getattr(vehicle, name) == pytest.approx(getattr(PARAMS, name), rel=EXACT)
+        assert vehicle.spin_directions == PARAMS.spin_directions
+        np.testing.assert_allclose(vehicle.inertia, PARAMS.inertia, rtol=EXACT)
+    assert PARAMS.footprint_radius <= 0.17  # compact: rotor tips within 0.17 m
+
+
+@pytest.mark.parametrize("field, value", [
+    ("mass", 1.3),
+    ("inertia", (0.011, 0.011, 0.02)),
+    ("arm_length", 0.12),
+    ("rotor_max_thrust", 10.0),
+    ("yaw_moment_coefficient", 0.02),
+    ("spin_directions", (-1, 1, -1, 1)),
+    ("hardpoint_offset", 0.1),
+])
+def test_readback_mismatch_names_the_field(paper_model, field: str, value) -> None:
+    model, ids = paper_model
+    wrong = replace(PARAMS, **{field: value})
+    with pytest.raises(ModelMismatchError) as err:
+        check_model_matches(model, ids, wrong)
+    message = str(err.value)
+    assert field in message and "model value" in message and repr(value) in message
+
+
+def test_compile_scene_runs_the_check(paper: Scenario) -> None:
+    with pytest.raises(ModelMismatchError, match="arm_length"):
+        compile_scene(paper, params=replace(PARAMS, arm_length=0.2))
