@@ -63,14 +63,14 @@ REFINE_EPS = 1e-9
 """Tolerance of the second OSQP solve when the first one cannot be certified."""
 
 ACTIVE_TOL = 1e-7
-"""|y| above which OSQP's dual marks a row active for the polish step."""
+"""|y| above which OSQP's dual marks a row active (the first active-set guess)."""
 
-PRIMAL_ACTIVE_TOL = 1e-5
+PRIMAL_ACTIVE_TOL = 1e-4
 """Relative distance to a bound at which OSQP's iterate marks a row active
 (the second active-set guess)."""
 
-OBJECTIVE_TOL = 1e-4
-"""A polished point may exceed OSQP's objective by this relative amount."""
+ACTIVE_SET_ITERATIONS = 20
+"""Cap on the active-set iterations that certify a solution OSQP left inexact."""
 
 _USABLE_STATUS = (
     osqp.SolverStatus.OSQP_SOLVED,
@@ -418,11 +418,9 @@ class CbfQp:
         """A feasible, optimal point from this OSQP result, or None.
 
         OSQP's iterate is taken when OSQP reports ``solved`` and it meets
-        every row to FEASIBILITY_TOL. Otherwise its active set, guessed first
-        from the dual and then from the primal iterate, is polished
-        (:meth:`_polish`): the equality-constrained QP on that set is solved
-        exactly, and the result is taken when it is feasible and no worse
-        than OSQP's objective by more than OBJECTIVE_TOL (relative).
+        every row to FEASIBILITY_TOL (the common case). Otherwise OSQP's
+        active set, guessed from its dual and then from its primal iterate,
+        seeds :meth:`_active_set`, which returns only KKT points.
         """
         info = solution.info  # type: ignore[attr-defined]
         x, y = solution.x, solution.y  # type: ignore[attr-defined]
@@ -432,12 +430,10 @@ class CbfQp:
             return None
         if info.status_val == osqp.SolverStatus.OSQP_SOLVED and self._violation(x) <= FEASIBILITY_TOL:
             return x
-        f_osqp = float(x @ (self._p_diag * x))
-        f_limit = f_osqp + OBJECTIVE_TOL * (1.0 + abs(f_osqp))
         for upper_active, active in (self._active_from_dual(y), self._active_from_primal(x)):
-            polished = self._polish(upper_active, active)
-            if polished is not None and float(polished @ (self._p_diag * polished)) <= f_limit:
-                return polished
+            refined = self._active_set(upper_active, active)
+            if refined is not None:
+                return refined
         return None
 
     def _active_from_dual(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -454,17 +450,41 @@ class CbfQp:
             ax - self._lower <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(self._lower)))
         return upper_active, upper_active | lower_active
 
-    def _polish(self, upper_active: np.ndarray, active: np.ndarray) -> np.ndarray | None:
-        """min 1/2 x^T P x s.t. the active rows hold with equality; None unless feasible.
+    def _active_set(self, upper_active: np.ndarray, active: np.ndarray) -> np.ndarray | None:
+        """Primal-dual active-set iterations from a guessed active set.
 
-        With P diagonal, x = P^-1 A^T nu where (A P^-1 A^T) nu = b; the
-        least-squares nu also covers rank-deficient (degenerate) active sets.
+        Each iteration solves min 1/2 x^T P x on the active rows held at
+        their bounds: x = P^-1 A^T nu with (A P^-1 A^T) nu = b (least squares
+        for a rank-deficient set), multipliers mu = -nu. A row with a wrong-
+        signed multiplier is released; else the most violated inactive row is
+        added; else x is a KKT point of this strictly convex QP, hence its
+        unique optimum, and is returned. None after ACTIVE_SET_ITERATIONS.
         """
-        a = self._A[active]
-        b = np.where(upper_active, self._upper, self._lower)[active]
-        a_pinv = a * self._p_inv
-        nu = np.linalg.lstsq(a_pinv @ a.T, b, rcond=None)[0]
-        x = a_pinv.T @ nu
-        if not np.all(np.isfinite(x)) or self._violation(x) > FEASIBILITY_TOL:
-            return None
-        return x
+        upper_active, active = upper_active.copy(), active.copy()
+        sign = np.empty(self.num_rows)
+        for _ in range(ACTIVE_SET_ITERATIONS):
+            a = self._A[active]
+            b = np.where(upper_active, self._upper, self._lower)[active]
+            a_pinv = a * self._p_inv
+            nu = np.linalg.lstsq(a_pinv @ a.T, b, rcond=None)[0]
+            x = a_pinv.T @ nu
+            # mu = -nu must be >= 0 at an upper bound, <= 0 at a lower bound.
+            sign[:] = np.where(upper_active, 1.0, -1.0)
+            sign[self._is_equality] = 0.0
+            wrong = np.zeros(self.num_rows)
+            wrong[active] = sign[active] * nu
+            worst = int(np.argmax(wrong))
+            if wrong[worst] > ACTIVE_TOL * (1.0 + float(np.max(np.abs(nu), initial=0.0))):
+                active[worst] = upper_active[worst] = False
+                continue
+            ax = self._A @ x
+            over, under = ax - self._upper, self._lower - ax
+            over[active], under[active] = -np.inf, -np.inf
+            row_over, row_under = int(np.argmax(over)), int(np.argmax(under))
+            if max(over[row_over], under[row_under]) <= FEASIBILITY_TOL:
+                return x if np.all(np.isfinite(x)) else None
+            if over[row_over] >= under[row_under]:
+                active[row_over] = upper_active[row_over] = True
+            else:
+                active[row_under] = True
+        return None

@@ -82,6 +82,18 @@ def cmd_kinematic(args: argparse.Namespace) -> int:
     return _exit_status(metrics, allow_unsafe=args.allow_unsafe)
 
 
+def cmd_fly(args: argparse.Namespace) -> int:
+    from mjsim.jobs import fly_job
+    from mjsim.physics import PhysicsOptions
+
+    scenario = _scenario(args, {"sim.duration": args.duration, "payload.mass": args.payload_mass,
+                                "flight.compensation": args.compensation})
+    out = writable_dir(Path(args.out))
+    options = PhysicsOptions(with_safety=not args.paper_exact)
+    metrics = fly_job(scenario, out, options)
+    return _exit_status(metrics, allow_unsafe=args.allow_unsafe)
+
+
 def cmd_model(args: argparse.Namespace) -> int:
     from mjsim.assembly import export_scene
 
@@ -136,6 +148,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-unsafe", action="store_true",
                    help="exit 0 even if a clearance is negative")
     p.set_defaults(func=cmd_kinematic)
+
+    p = sub.add_parser("fly", help="fly the MuJoCo plant (QP -> flight controller -> rotors)")
+    scenario_arg(p)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--duration", type=_positive_float("--duration"), help="simulated time [s]")
+    p.add_argument("--payload-mass", type=_non_negative_float("--payload-mass"),
+                   help="total payload mass [kg] (0: as light as MuJoCo allows)")
+    p.add_argument("--compensation", choices=("none", "feedforward"),
+                   help="payload compensation of the flight controller")
+    p.add_argument("--paper-exact", action="store_true",
+                   help="no safety margins: eq. (19) exactly as printed")
+    p.add_argument("--allow-unsafe", action="store_true",
+                   help="exit 0 even after a collision or a negative clearance")
+    p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("model", help="export the assembled MJCF scene")
     scenario_arg(p)

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from mjsim.figures import write_paper_figures
+import numpy as np
+
+from mjsim.figures import fig_edge_drift, fig_paths_overlay, write_paper_figures
 from mjsim.kinematic import run_kinematic
 from mjsim.metrics import compute_metrics, summary_lines
 from mjsim.runlog import atomic_write_json
 from mjsim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from mjsim.physics import PhysicsOptions
 
 
 def kinematic_job(scenario: Scenario, out: Path, quiet: bool = False) -> dict[str, Any]:
@@ -24,4 +29,33 @@ def kinematic_job(scenario: Scenario, out: Path, quiet: bool = False) -> dict[st
         for event in log.events:
             print(f"  event: {event}")
         print(f"  wrote {out}/metrics.json, log.npz, fig4/5/6 PNGs")
+    return metrics
+
+
+def fly_job(scenario: Scenario, out: Path, options: "PhysicsOptions",
+            quiet: bool = False) -> dict[str, Any]:
+    """``mjsim fly``: the physics run plus its kinematic twin for comparison.
+
+    The twin runs the same guidance (same safety margins) on the kinematic
+    model, so ``deviation_from_kinematic_max_m`` isolates the plant.
+    """
+    from mjsim.physics import run_physics
+
+    log = run_physics(scenario, options)
+    duration = float(log.t[-1]) if options.duration is None else options.duration
+    twin = run_kinematic(scenario, duration=duration, with_safety=options.with_safety)
+    metrics = compute_metrics(log, scenario)
+    n = min(len(log.t), len(twin.t))
+    metrics["deviation_from_kinematic_max_m"] = float(
+        np.linalg.norm(log.p[:n] - twin.p[:n], axis=2).max())
+    log.save(out / "log.npz")
+    atomic_write_json(out / "metrics.json", metrics)
+    write_paper_figures(log, scenario, out)
+    fig_edge_drift(log, scenario, out / "fig_edge_drift.png")
+    fig_paths_overlay(log, twin, scenario, out / "fig_paths_overlay.png")
+    if not quiet:
+        print("\n".join(summary_lines(metrics)))
+        for event in log.events:
+            print(f"  event: {event}")
+        print(f"  wrote {out}/metrics.json, log.npz and figures")
     return metrics

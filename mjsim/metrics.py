@@ -128,7 +128,34 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
     }
     if "edge_projection_m" in log.extra:
         metrics["edge_projection_max_m"] = float(log.extra["edge_projection_m"].max())
+    if log.mode == "physics":
+        metrics.update(physics_metrics(log, scenario))
     return metrics
+
+
+def physics_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
+    """Keys only a physics run has (see README, "Metrics")."""
+    extra = log.extra
+    tracking = extra["velocity"][..., :2] - extra["v_cmd"]  # (T, 4, 2)
+    altitude = extra["hardpoints"][..., 2] - float(extra["altitude_ref_m"])
+    hard_xy = extra["hardpoints"][..., :2]
+    vehicle_clearance = (
+        np.linalg.norm(hard_xy[:, :, None, :] - scenario.obstacle_centers[None, None], axis=3)
+        - scenario.obstacle_radii[None, None, :]).min(axis=(0, 1))
+    return {
+        "collisions": int(extra["collisions"]),
+        "tracking_error_rms_mps": float(np.sqrt(np.mean(np.sum(tracking ** 2, axis=2)))),
+        "rotor_saturation_fraction": float(extra["rotor_saturation_fraction"]),
+        "altitude_error_max_m": float(np.abs(altitude).max()),
+        "payload_mass_kg": float(extra["payload_mass_kg"]),
+        "compensation": str(extra["compensation"]),
+        "hardpoint_clearance_min_m": [float(v) for v in vehicle_clearance],
+        "unstable": bool(int(extra["unstable"])),
+        "safety_margins": bool(int(extra["with_safety"])),
+        "guidance_input": str(extra["guidance_input"]),
+        "reference_deviation_max_m": float(
+            np.linalg.norm(log.p - extra["reference"], axis=2).max()),
+    }
 
 
 def is_safe(metrics: dict[str, Any]) -> bool:

@@ -107,21 +107,39 @@ class Guidance:
     edge_stabilization: float = 2.0
 
 
+GUIDANCE_INPUTS = ("reference", "measured")
+
+
 @dataclass(frozen=True)
 class Safety:
-    """Margins that cover the gap between Assumption 1 and a real plant.
+    """How a physics run closes the gap between Assumption 1 and a real plant.
 
     Used by physics runs only; ``mjsim kinematic`` solves eq. (19) as printed.
+    ``mjsim fly --paper-exact`` sets margins to 0 and guidance_input to
+    "measured".
 
     Attributes:
         obstacle_margin: Added to every obstacle radius in the payload
-            barrier (18) [m]; covers boom thickness and tracking lag.
+            barrier (18) [m]; covers the vehicle footprint (rotor tips around
+            each hardpoint), the boom radius and the tracking error.
         vehicle_radius: Radius of a disc around each hardpoint that gets its
             own barrier of the form (12) [m]; 0 disables those rows.
+        guidance_input: What the QP is solved on. "measured": the MuJoCo
+            hardpoints every control period (the literal realization).
+            "reference": a reference formation integrated from the QP's own
+            output (so p_dot = u holds exactly for it) and pulled toward the
+            measured hardpoints at ``anchor_bandwidth``; the vehicles track
+            it with position feedback ``tracking_gain``.
+        anchor_bandwidth: Rate at which the reference converges to the
+            measured hardpoints [1/s].
+        tracking_gain: Position feedback toward the reference [1/s].
     """
 
     obstacle_margin: float = 0.15
-    vehicle_radius: float = 0.17
+    vehicle_radius: float = 0.0
+    guidance_input: str = "reference"
+    anchor_bandwidth: float = 0.5
+    tracking_gain: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -435,6 +453,11 @@ def validate(s: Scenario) -> None:
     sf = s.safety
     _check(sf.obstacle_margin >= 0, "safety.obstacle_margin", "must be >= 0", sf.obstacle_margin)
     _check(sf.vehicle_radius >= 0, "safety.vehicle_radius", "must be >= 0", sf.vehicle_radius)
+    _check(sf.guidance_input in GUIDANCE_INPUTS, "safety.guidance_input",
+           f"must be one of {', '.join(GUIDANCE_INPUTS)}", sf.guidance_input)
+    _check(sf.anchor_bandwidth >= 0, "safety.anchor_bandwidth", "must be >= 0",
+           sf.anchor_bandwidth)
+    _check(sf.tracking_gain >= 0, "safety.tracking_gain", "must be >= 0", sf.tracking_gain)
     _check(s.payload.mass >= 0, "payload.mass", "must be >= 0", s.payload.mass)
 
     f = s.flight

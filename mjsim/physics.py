@@ -1,0 +1,254 @@
+"""Physics runner: the CBF-QP and the flight controller on the MuJoCo plant.
+
+Per physics step (dt = ``sim.timestep``) the flight controller maps the
+held velocity reference to rotor thrusts, which enter MuJoCo only through the
+rotor actuators (``data.ctrl``). Every ``control_substeps`` steps the QP is
+solved on the hardpoints' xy, the points where the booms are coupled, and its
+output is held (zero-order hold). Nothing else touches the state.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from controllers.cbf_qp import CbfQp
+from controllers.flight import FlightController, FlightGains
+from controllers.geometry import lambda_points
+from controllers.vehicle import QuadrotorParams
+from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
+from mjsim.guidance import qp_params
+from mjsim.kinematic import MAX_LOGGED_EVENTS, project_edges
+from mjsim.runlog import RunLog
+from mjsim.scenario import Scenario
+
+_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_INERTIA,
+             mujoco.mjtWarning.mjWARN_CNSTRFULL, mujoco.mjtWarning.mjWARN_CONTACTFULL)
+
+
+@dataclass(frozen=True)
+class PhysicsOptions:
+    """What a physics run may override on top of the scenario.
+
+    Attributes:
+        payload_mass: Total ring mass [kg]; None keeps the scenario's.
+        compensation: "none" / "feedforward"; None keeps the scenario's.
+        duration: Simulated time [s]; None keeps the scenario's.
+        with_safety: Apply the scenario's [safety] margins (False: eq. (19)
+            exactly as printed, "paper-exact").
+        record_state: Log qpos at the control rate (needed to re-render).
+    """
+
+    payload_mass: float | None = None
+    compensation: str | None = None
+    duration: float | None = None
+    with_safety: bool = True
+    record_state: bool = True
+
+
+class SimulationUnstable(RuntimeError):
+    """MuJoCo reported a warning or the state became non-finite."""
+
+
+class Plant:
+    """Compiled scene plus the index arrays that gather the controller's state.
+
+    Args:
+        scenario: Validated scenario.
+        payload_mass: Requested total ring mass [kg] (0 maps to the floor).
+    """
+
+    def __init__(self, scenario: Scenario, payload_mass: float) -> None:
+        self.params = QuadrotorParams()
+        self.model, self.ids = compile_scene(scenario, payload_mass, self.params)
+        self.data = mujoco.MjData(self.model)
+        ids: SceneIds = self.ids
+        self.qpos_index = ids.qpos_adr[:, None] + np.arange(3)  # (4, 3) positions
+        self.qvel_index = ids.qvel_adr[:, None] + np.arange(6)  # (4, 6) lin + ang
+        self.actuator_index = ids.actuators.ravel()
+        self.payload_mass = effective_payload_mass(payload_mass)
+        mujoco.mj_forward(self.model, self.data)
+
+    def hardpoints(self) -> np.ndarray:
+        """(4, 3) [m]."""
+        return self.data.site_xpos[self.ids.hardpoint_sites]
+
+    def hardpoint_velocities(self) -> np.ndarray:
+        """World linear velocity of each hardpoint, (4, 3) [m/s]."""
+        out = np.empty((4, 3))
+        vel = np.empty(6)
+        for k, site in enumerate(self.ids.hardpoint_sites):
+            mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, int(site),
+                                     vel, 0)
+            out[k] = vel[3:]
+        return out
+
+    def warnings(self) -> list[str]:
+        return [f"MuJoCo warning {w.name} ({self.data.warning[w].number}x)"
+                for w in _WARNINGS if self.data.warning[w].number > 0]
+
+
+def flight_gains(scenario: Scenario, compensation: str) -> FlightGains:
+    f = scenario.flight
+    return FlightGains(compensation=compensation, velocity_gain=f.velocity_gain,
+                       altitude_kp=f.altitude_kp, altitude_kd=f.altitude_kd,
+                       attitude_kp=f.attitude_kp, attitude_kd=f.attitude_kd,
+                       yaw_kp=f.yaw_kp, yaw_kd=f.yaw_kd, max_tilt=f.max_tilt)
+
+
+def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
+                qp: CbfQp | None = None) -> RunLog:
+    """Fly ``scenario`` on the MuJoCo plant.
+
+    Returns the log sampled at the control rate; every barrier in it is
+    measured on the MuJoCo state. If MuJoCo warns or the state turns
+    non-finite the run stops there; the partial log is returned with
+    ``extra["unstable"] = 1`` and the reason in ``events``.
+    """
+    duration = scenario.sim.duration if options.duration is None else options.duration
+    payload_mass = scenario.payload.mass if options.payload_mass is None else options.payload_mass
+    compensation = options.compensation or scenario.flight.compensation
+    safety = scenario.safety
+    use_reference = options.with_safety and safety.guidance_input == "reference"
+    plant = Plant(scenario, payload_mass)
+    model, data, ids = plant.model, plant.data, plant.ids
+
+    qp = CbfQp(qp_params(scenario, options.with_safety)) if qp is None else qp
+    controller = FlightController(plant.params, flight_gains(scenario, compensation),
+                                  payload_share=plant.payload_mass / 4)
+
+    substeps = scenario.control_substeps
+    period = 1.0 / scenario.guidance.control_rate
+    samples = int(round(duration * scenario.guidance.control_rate)) + 1
+    centers, radii = scenario.obstacle_centers, scenario.obstacle_radii
+    m_obs = len(scenario.obstacles)
+    d = scenario.edge_length
+    g = scenario.guidance
+    z_ref = np.full(4, scenario.formation.altitude + plant.params.hardpoint_offset)
+    yaw_ref = np.zeros(4)
+    anchor = safety.anchor_bandwidth * period
+    tracking = safety.tracking_gain
+
+    t = np.zeros(samples)
+    p_log = np.zeros((samples, 4, 2))
+    u_log = np.zeros((samples, 4, 2))
+    cmd_log = np.zeros((samples, 4, 2))
+    ref_log = np.zeros((samples, 4, 2))
+    h_obs = np.zeros((samples, m_obs))
+    h_shape = np.zeros(samples)
+    lam = np.zeros((samples, m_obs, 2))
+    slack = np.zeros((samples, 2))
+    fallback = np.zeros(samples, dtype=bool)
+    hard_log = np.zeros((samples, 4, 3))
+    vel_log = np.zeros((samples, 4, 3))
+    qpos_log = np.zeros((samples if options.record_state else 0, model.nq))
+    saturated = 0
+    contact_events = 0
+    touching: set[tuple[int, int]] = set()
+    obstacle_geoms = set(int(g_) for g_ in ids.obstacle_geoms)
+    moving_geoms = set(int(g_) for g_ in np.concatenate([ids.vehicle_geoms.ravel(),
+                                                          ids.boom_geoms]))
+    events: list[str] = []
+    unstable = False
+    qpos, qvel, xmat, ctrl = data.qpos, data.qvel, data.xmat, data.ctrl
+    bodies, act = ids.vehicle_bodies, plant.actuator_index
+    qpos_index, qvel_index = plant.qpos_index, plant.qvel_index
+    reference = plant.hardpoints()[:, :2].copy()
+    u = np.zeros((4, 2))
+
+    start = time.perf_counter()
+    n = samples
+    for k in range(samples):
+        hard = plant.hardpoints().copy()
+        measured = hard[:, :2]
+        if use_reference and k > 0:
+            # Kinematic model p_dot = u for the reference, pulled toward the plant.
+            reference = project_edges(reference + u * period + anchor * (measured - reference), d)
+        result = qp.solve(reference if use_reference else measured.copy())
+        u = result.u
+        v_cmd = u + tracking * (reference - measured) if use_reference else u
+
+        t[k] = data.time
+        p_log[k], u_log[k], cmd_log[k], ref_log[k], hard_log[k] = (
+            measured, u, v_cmd, reference if use_reference else measured, hard)
+        vel_log[k] = plant.hardpoint_velocities()
+        if m_obs:
+            measured_lam = lambda_points(measured, centers)
+            h_obs[k] = measured_lam.distances - radii
+            lam[k] = measured_lam.points
+        d13 = float(np.linalg.norm(measured[0] - measured[2]))
+        h_shape[k] = (d13 - g.delta_min) * (g.delta_max - d13)
+        slack[k] = result.slack
+        if options.record_state:
+            qpos_log[k] = qpos
+        if result.fallback:
+            fallback[k] = True
+            if len(events) < MAX_LOGGED_EVENTS:
+                events.append(f"t={data.time:.3f} s: QP {result.status}; fallback u = 0")
+        if k == samples - 1:
+            break
+        for _ in range(substeps):
+            velocity = qvel[qvel_index]
+            out = controller.compute(qpos[qpos_index], velocity[:, :3],
+                                     xmat[bodies].reshape(4, 3, 3), velocity[:, 3:],
+                                     v_cmd, z_ref, yaw_ref)
+            ctrl[act] = out.thrusts.ravel()
+            saturated += int(np.count_nonzero(out.clipped))
+            mujoco.mj_step(model, data)
+            if data.ncon:
+                contact_events += _new_contacts(data, obstacle_geoms, moving_geoms, touching)
+            elif touching:
+                touching.clear()
+        problems = plant.warnings()
+        if problems or not np.all(np.isfinite(qpos)):
+            unstable = True
+            # MuJoCo resets data after a bad acceleration, so name the period instead.
+            events.append(f"t={t[k]:.3f}..{t[k] + period:.3f} s: simulation unstable: "
+                          + ("; ".join(problems) or "non-finite state"))
+            n = k + 1  # samples 0..k were logged before the bad steps
+            break
+    wall = time.perf_counter() - start
+    if fallback.sum() > len([e for e in events if "QP" in e]):
+        events.append(f"... {int(fallback.sum())} QP fallbacks in total")
+
+    steps_done = max(1, (n - 1) * substeps)
+    extra = {
+        "hardpoints": hard_log[:n],
+        "velocity": vel_log[:n],
+        "v_cmd": cmd_log[:n],
+        "reference": ref_log[:n],
+        "rotor_saturation_fraction": np.array(saturated / (steps_done * 16.0)),
+        "collisions": np.array(contact_events),
+        "unstable": np.array(int(unstable)),
+        "payload_mass_kg": np.array(plant.payload_mass),
+        "altitude_ref_m": np.array(scenario.formation.altitude),
+        "compensation": np.array(compensation),
+        "with_safety": np.array(int(options.with_safety)),
+        "guidance_input": np.array("reference" if use_reference else "measured"),
+    }
+    if options.record_state:
+        extra["qpos"] = qpos_log[:n]
+    return RunLog(
+        mode="physics", t=t[:n], p=p_log[:n], u=u_log[:n], h_obstacle=h_obs[:n],
+        h_shape=h_shape[:n], lambda_point=lam[:n], slack=slack[:n], qp_fallback=fallback[:n],
+        extra=extra, events=events, wall_time_s=wall,
+    )
+
+
+def _new_contacts(data: mujoco.MjData, obstacles: set[int], moving: set[int],
+                  touching: set[tuple[int, int]]) -> int:
+    """Update the set of touching (moving, obstacle) geom pairs; return how many are new."""
+    now = set()
+    for contact in data.contact[: data.ncon]:
+        a, b = int(contact.geom[0]), int(contact.geom[1])
+        if a in obstacles and b in moving:
+            now.add((b, a))
+        elif b in obstacles and a in moving:
+            now.add((a, b))
+    new = len(now - touching)
+    touching.clear()
+    touching.update(now)
+    return new
