@@ -72,6 +72,9 @@ PRIMAL_ACTIVE_TOL = 1e-4
 ACTIVE_SET_ITERATIONS = 20
 """Cap on the active-set iterations that certify a solution OSQP left inexact."""
 
+PRIMAL_ACTIVE_SET_ITERATIONS = 100
+"""Cap on the primal active-set iterations of the last-resort solve."""
+
 _USABLE_STATUS = (
     osqp.SolverStatus.OSQP_SOLVED,
     osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
@@ -434,7 +437,7 @@ class CbfQp:
             refined = self._active_set(upper_active, active)
             if refined is not None:
                 return refined
-        return None
+        return self._primal_active_set()
 
     def _active_from_dual(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(upper-active, active) row masks from OSQP's dual y."""
@@ -449,6 +452,60 @@ class CbfQp:
         lower_active = self._has_lower & (
             ax - self._lower <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(self._lower)))
         return upper_active, upper_active | lower_active
+
+    def _primal_active_set(self) -> np.ndarray | None:
+        """Textbook primal active-set method from Theorem 4's hover point.
+
+        Starts at the minimum-norm u that meets the edge rows (u = 0 when the
+        edges are exact) with each slack at the value that meets its CLF row,
+        which is feasible in the safe set. The working set stays linearly
+        independent (a blocking row always has a_i . p != 0 while A_W p = 0),
+        so degenerate active sets cannot make it cycle the way a guessed set
+        can. Returns the optimum, or None if the start is infeasible (the
+        state has left the safe set) or the iteration cap is hit.
+        """
+        A, lower, upper = self._A, self._lower, self._upper
+        eq = self._is_equality
+        a_eq = A[eq]
+        x = a_eq.T @ np.linalg.solve(a_eq @ a_eq.T, upper[eq])
+        ax = A @ x
+        x[8] = max(0.0, ax[self.row_clf_target] - upper[self.row_clf_target])
+        x[9] = max(0.0, ax[self.row_clf_circle] - upper[self.row_clf_circle])
+        if self._violation(x) > FEASIBILITY_TOL:
+            return None
+        working = eq.copy()
+        at_upper = eq.copy()
+        for _ in range(PRIMAL_ACTIVE_SET_ITERATIONS):
+            a = A[working]
+            b = np.where(at_upper, upper, lower)[working]
+            a_pinv = a * self._p_inv
+            nu = np.linalg.solve(a_pinv @ a.T, b)
+            step = a_pinv.T @ nu - x
+            if float(np.max(np.abs(step))) <= 1e-12:
+                sign = np.where(at_upper, 1.0, -1.0)[working]
+                sign[eq[working]] = 0.0
+                wrong = sign * nu  # > 0: multiplier mu = -nu has the wrong sign
+                worst = int(np.argmax(wrong))
+                if wrong[worst] <= ACTIVE_TOL * (1.0 + float(np.max(np.abs(nu)))):
+                    return x
+                row = np.flatnonzero(working)[worst]
+                working[row] = at_upper[row] = False
+                continue
+            ax, a_step = A @ x, A @ step
+            alpha, blocking, blocking_upper = 1.0, -1, False
+            with np.errstate(divide="ignore", invalid="ignore"):
+                to_upper = np.where(~working & (a_step > 1e-14), (upper - ax) / a_step, np.inf)
+                to_lower = np.where(~working & (a_step < -1e-14), (lower - ax) / a_step, np.inf)
+            i_up, i_lo = int(np.argmin(to_upper)), int(np.argmin(to_lower))
+            if to_upper[i_up] < alpha:
+                alpha, blocking, blocking_upper = max(0.0, float(to_upper[i_up])), i_up, True
+            if to_lower[i_lo] < alpha:
+                alpha, blocking, blocking_upper = max(0.0, float(to_lower[i_lo])), i_lo, False
+            x = x + alpha * step
+            if blocking >= 0:
+                working[blocking] = True
+                at_upper[blocking] = blocking_upper
+        return None
 
     def _active_set(self, upper_active: np.ndarray, active: np.ndarray) -> np.ndarray | None:
         """Primal-dual active-set iterations from a guessed active set.

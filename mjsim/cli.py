@@ -1,7 +1,7 @@
 """The ``mjsim`` command line. Parsing and dispatch only; work lives elsewhere.
 
 Exit status: 0 success, 2 bad input, 3 unsafe result (collision or negative
-clearance), 4 deadlock or not converged, 5 simulation unstable.
+clearance), 4 deadlock, 5 simulation unstable.
 """
 
 from __future__ import annotations
@@ -123,10 +123,13 @@ def _exit_status(metrics: dict[str, Any], allow_unsafe: bool) -> int:
         print("error: safety violated (collision or negative obstacle clearance); "
               "pass --allow-unsafe to accept", file=sys.stderr)
         return EXIT_UNSAFE
-    if metrics["deadlock"] or not metrics["converged"]:
-        reason = "deadlock" if metrics["deadlock"] else "did not reach the standoff circle"
-        print(f"error: run not successful: {reason}", file=sys.stderr)
+    if metrics["deadlock"]:
+        print(f"error: run not successful: deadlock detected at t = "
+              f"{metrics['deadlock_time_s']:.2f} s", file=sys.stderr)
         return EXIT_STUCK
+    if not metrics["converged"]:
+        print("note: the formation has not reached the standoff circle within the run "
+              "(no deadlock detected; try a longer --duration)", file=sys.stderr)
     return EXIT_OK
 
 

@@ -10,8 +10,8 @@ import numpy as np
 from mjsim.figures import fig_edge_drift, fig_paths_overlay, write_paper_figures
 from mjsim.kinematic import run_kinematic
 from mjsim.metrics import compute_metrics, summary_lines
-from mjsim.runlog import atomic_write_json
-from mjsim.scenario import Scenario
+from mjsim.runlog import atomic_write_bytes, atomic_write_json
+from mjsim.scenario import Scenario, scenario_to_toml
 
 if TYPE_CHECKING:
     from mjsim.physics import PhysicsOptions
@@ -21,6 +21,7 @@ def kinematic_job(scenario: Scenario, out: Path, quiet: bool = False) -> dict[st
     """``mjsim kinematic``: eq. (19) as printed on the single-integrator model."""
     log = run_kinematic(scenario)
     metrics = compute_metrics(log, scenario)
+    write_run_inputs(out, scenario, {"mode": "kinematic"})
     log.save(out / "log.npz")
     atomic_write_json(out / "metrics.json", metrics)
     write_paper_figures(log, scenario, out)
@@ -48,6 +49,9 @@ def fly_job(scenario: Scenario, out: Path, options: "PhysicsOptions",
     n = min(len(log.t), len(twin.t))
     metrics["deviation_from_kinematic_max_m"] = float(
         np.linalg.norm(log.p[:n] - twin.p[:n], axis=2).max())
+    write_run_inputs(out, scenario, {"mode": "physics", "with_safety": options.with_safety,
+                                     "payload_mass": options.payload_mass,
+                                     "compensation": options.compensation})
     log.save(out / "log.npz")
     atomic_write_json(out / "metrics.json", metrics)
     write_paper_figures(log, scenario, out)
@@ -59,3 +63,10 @@ def fly_job(scenario: Scenario, out: Path, options: "PhysicsOptions",
             print(f"  event: {event}")
         print(f"  wrote {out}/metrics.json, log.npz and figures")
     return metrics
+
+
+def write_run_inputs(out: Path, scenario: Scenario, options: dict[str, Any]) -> None:
+    """``scenario.toml`` (fully resolved) and ``run.json`` (options): enough to
+    rebuild the model and re-render the run without simulating again."""
+    atomic_write_bytes(out / "scenario.toml", scenario_to_toml(scenario).encode())
+    atomic_write_json(out / "run.json", options)

@@ -43,27 +43,30 @@ def obstacle_clearances(p: np.ndarray, scenario: Scenario) -> np.ndarray:
     return signed_distances(p, scenario.obstacle_centers) - scenario.obstacle_radii[None, :]
 
 
-def detect_deadlock(t: np.ndarray, speed: np.ndarray, converged: np.ndarray,
+def detect_deadlock(t: np.ndarray, p: np.ndarray, short: np.ndarray,
                     hold_time: float, speed_tol: float) -> float | None:
-    """First time the formation has been at rest, unconverged, for ``hold_time``.
+    """First time the formation has been at rest short of the target for ``hold_time``.
+
+    "At rest" is judged on net displacement, not instantaneous speed: the QP
+    output can chatter at the control rate (see README) while the formation
+    goes nowhere. At sample k the formation is at rest when every UAV is
+    within ``speed_tol * hold_time`` of where it was ``hold_time`` earlier.
 
     Args:
-        t: (T,) [s]. speed: largest UAV speed per sample, (T,) [m/s].
-        converged: whether the standoff goal is met per sample, (T,).
+        t: (T,) [s]. p: positions (T, 4, 2) [m].
+        short: whether the formation is short of the standoff circle per
+            sample (centroid farther than R from the target), (T,).
+        speed_tol: mean speed below which a UAV counts as at rest [m/s].
     Returns:
         The detection time [s], or None.
     """
-    stuck = (speed < speed_tol) & ~converged
-    start = None
-    for k in range(t.size):
-        if not stuck[k]:
-            start = None
-            continue
-        if start is None:
-            start = t[k]
-        if t[k] - start >= hold_time:
-            return float(t[k])
-    return None
+    lag = int(np.searchsorted(t, t[0] + hold_time))
+    if lag <= 0 or lag >= t.size:
+        return None
+    moved = np.linalg.norm(p[lag:] - p[:-lag], axis=2).max(axis=1)  # (T - lag,)
+    stuck = (moved < speed_tol * hold_time) & short[lag:] & short[:-lag]
+    hits = np.flatnonzero(stuck)
+    return float(t[lag + hits[0]]) if hits.size else None
 
 
 def standoff_state(p: np.ndarray, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -88,11 +91,8 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
     centroid_err, standoff_err = standoff_state(p, scenario)
     converged = (centroid_err < CONVERGENCE_TOL_M) & (standoff_err < CONVERGENCE_TOL_M)
 
-    if "velocity" in log.extra:  # physics: measured hardpoint velocity (T, 4, 3)
-        speed = np.linalg.norm(log.extra["velocity"][..., :2], axis=2).max(axis=1)
-    else:
-        speed = np.linalg.norm(log.u, axis=2).max(axis=1)
-    deadlock_at = detect_deadlock(log.t, speed, converged, scenario.sim.deadlock_time,
+    short = centroid_err > scenario.target.standoff_radius
+    deadlock_at = detect_deadlock(log.t, p, short, scenario.sim.deadlock_time,
                                   scenario.sim.deadlock_speed)
 
     if "hardpoints" in log.extra:  # physics: boom anchors in 3-D (T, 4, 3)

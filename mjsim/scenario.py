@@ -183,13 +183,14 @@ class Sim:
             multiple of it.
         deadlock_time: A formation at rest short of the standoff circle for
             longer than this is reported as deadlocked [s].
-        deadlock_speed: "At rest" means every UAV slower than this [m/s].
+        deadlock_speed: "At rest" means every UAV's net displacement over
+            ``deadlock_time`` is below ``deadlock_speed * deadlock_time`` [m/s].
     """
 
     duration: float = 100.0
     timestep: float = 0.001
     deadlock_time: float = 10.0
-    deadlock_speed: float = 1e-3
+    deadlock_speed: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -240,6 +241,35 @@ class Scenario:
             updated = replace(updated, **{section: replace(current, **values)})
         validate(updated)
         return updated
+
+
+# ---------------------------------------------------------------- writing
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """The fully resolved scenario as TOML; :func:`parse_scenario` reads it back
+    to an equal object (run directories keep one, so a run can be re-rendered)."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (tuple, list)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(float(v))
+
+    lines = [f"name = {value(s.name)}", "", "[formation]",
+             f"positions = {value(s.formation.positions)}",
+             f"altitude = {value(s.formation.altitude)}", "", "[target]",
+             f"position = {value(s.target.position)}",
+             f"standoff_radius = {value(s.target.standoff_radius)}"]
+    for obstacle in s.obstacles:
+        lines += ["", "[[obstacles]]", f"center = {value(obstacle.center)}",
+                  f"radius = {value(obstacle.radius)}", f"height = {value(obstacle.height)}"]
+    for section in ("guidance", "safety", "payload", "flight", "sim"):
+        table = getattr(s, section)
+        lines += ["", f"[{section}]"]
+        lines += [f"{f} = {value(getattr(table, f))}" for f in table.__dataclass_fields__]
+    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------- parsing
