@@ -1,0 +1,187 @@
+"""Closed-loop physics: flight controller on MuJoCo, and the full runner.
+
+Every check compares the simulation with a number computed independently of
+it: the reference altitude, the step's final value, the kinematic bounds of
+the paper, or a second identical run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from controllers.flight import FlightController
+from controllers.geometry import EDGES
+from controllers.vehicle import QuadrotorParams
+from mjsim.metrics import compute_metrics
+from mjsim.physics import PhysicsOptions, flight_gains, run_physics
+from mjsim.scenario import load_scenario
+
+SCENE = Path(__file__).resolve().parents[1] / "models" / "quadrotor" / "scene.xml"
+
+
+class SingleVehicle:
+    """One quadrotor from models/quadrotor/scene.xml under the flight controller."""
+
+    def __init__(self) -> None:
+        self.model = mujoco.MjModel.from_xml_path(str(SCENE))
+        self.data = mujoco.MjData(self.model)
+        key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, "hover")
+        mujoco.mj_resetDataKeyframe(self.model, self.data, key)
+        mujoco.mj_forward(self.model, self.data)
+        self.body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "quadrotor")
+        joint = self.model.body_jntadr[self.body]
+        self.qpos_adr = self.model.jnt_qposadr[joint]
+        self.qvel_adr = self.model.jnt_dofadr[joint]
+        self.actuators = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR,
+                                            f"thrust{r}") for r in range(4)]
+        scenario = load_scenario()
+        self.controller = FlightController(QuadrotorParams(),
+                                           flight_gains(scenario, "none"), n_vehicles=1)
+
+    def run(self, seconds: float, v_ref: np.ndarray, z_ref: float) -> tuple[np.ndarray, ...]:
+        """Step for ``seconds``; return t (T,), position (T, 3), velocity (T, 3)."""
+        d = self.data
+        steps = int(round(seconds / self.model.opt.timestep))
+        t, pos, vel = np.zeros(steps), np.zeros((steps, 3)), np.zeros((steps, 3))
+        for i in range(steps):
+            q = d.qpos[self.qpos_adr:self.qpos_adr + 3][None]
+            v = d.qvel[self.qvel_adr:self.qvel_adr + 6][None]
+            out = self.controller.compute(q, v[:, :3], d.xmat[self.body].reshape(1, 3, 3),
+                                          v[:, 3:], v_ref[None], np.array([z_ref]), np.zeros(1))
+            d.ctrl[self.actuators] = out.thrusts[0]
+            mujoco.mj_step(self.model, d)
+            t[i], pos[i], vel[i] = d.time, d.qpos[self.qpos_adr:self.qpos_adr + 3], \
+                d.qvel[self.qvel_adr:self.qvel_adr + 3]
+        return t, pos, vel
+
+    def warnings(self) -> int:
+        return int(sum(w.number for w in self.data.warning))
+
+
+def test_single_quadrotor_hover_holds_altitude_to_1cm() -> None:
+    vehicle = SingleVehicle()
+    z0 = float(vehicle.data.qpos[vehicle.qpos_adr + 2])
+    _, pos, _ = vehicle.run(5.0, np.zeros(2), z0)
+    # Requirement of the issue: altitude held to 1 cm over the whole hover.
+    assert np.max(np.abs(pos[:, 2] - z0)) < 0.01
+    assert np.max(np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1)) < 0.01
+    assert vehicle.warnings() == 0
+
+
+RISE_TIME_BOUND_S = 0.40
+"""10-90 % rise time bound of a 1 m/s velocity step. The loop is designed for
+velocity_gain 8 1/s (first-order t90 = ln(10)/8 = 0.29 s) behind an attitude
+loop; 0.40 s allows for the attitude lag and the tilt limit."""
+
+OVERSHOOT_BOUND = 0.10
+"""Overshoot bound of the same step (fraction of the step)."""
+
+
+def test_velocity_step_response_meets_rise_time_and_overshoot() -> None:
+    vehicle = SingleVehicle()
+    z0 = float(vehicle.data.qpos[vehicle.qpos_adr + 2])
+    t, pos, vel = vehicle.run(3.0, np.array([1.0, 0.0]), z0)
+    vx = vel[:, 0]
+    t10 = t[np.argmax(vx >= 0.1)]
+    t90 = t[np.argmax(vx >= 0.9)]
+    assert vx.max() >= 0.9, "never reached 90 % of the step"
+    assert t90 - t10 <= RISE_TIME_BOUND_S
+    assert vx.max() - 1.0 <= OVERSHOOT_BOUND
+    # The step settles: final velocity within 2 % of the reference, no lateral drift.
+    assert abs(vx[-1] - 1.0) < 0.02
+    assert np.max(np.abs(vel[:, 1])) < 0.02
+    # Altitude is held through the manoeuvre (thrust vector keeps its vertical part).
+    assert np.max(np.abs(pos[:, 2] - z0)) < 0.02
+    assert vehicle.warnings() == 0
+
+
+SHORT_RUN_S = 12.0
+"""Covers the squeeze between the obstacles (t ~ 4-9 s in the paper)."""
+
+
+@pytest.fixture(scope="module")
+def paper_short_run():
+    scenario = load_scenario()
+    log = run_physics(scenario, PhysicsOptions(duration=SHORT_RUN_S))
+    return scenario, log, compute_metrics(log, scenario)
+
+
+def test_paper_short_run_is_safe_on_the_mujoco_state(paper_short_run) -> None:
+    scenario, log, metrics = paper_short_run
+    assert not metrics["unstable"], log.events
+    assert metrics["collisions"] == 0
+    assert min(metrics["obstacle_clearance_min_m"]) > 0
+    # 3-D edge drift between the ball-joint anchors (the issue's 1e-3 m budget).
+    assert metrics["edge_length_drift_max_m"] <= 1e-3
+    assert scenario.guidance.delta_min <= metrics["diag13_min_m"]
+    assert metrics["diag13_max_m"] <= scenario.guidance.delta_max
+    assert metrics["qp_failures"] == 0
+
+
+def test_clearance_metric_matches_an_independent_brute_force(paper_short_run) -> None:
+    """Clearance recomputed by sampling the polygon boundary densely."""
+    scenario, log, metrics = paper_short_run
+    s = np.linspace(0.0, 1.0, 2001)
+    worst = np.full(len(scenario.obstacles), np.inf)
+    for p in log.p[::10]:
+        a, b = p[EDGES[:, 0]], p[EDGES[:, 1]]
+        boundary = (a[:, None] + s[None, :, None] * (b - a)[:, None]).reshape(-1, 2)
+        for m, obstacle in enumerate(scenario.obstacles):
+            dist = np.min(np.linalg.norm(boundary - np.array(obstacle.center), axis=1))
+            worst[m] = min(worst[m], dist - obstacle.radius)
+    # Sub-sampled in time (every 10th sample) and 1 mm boundary spacing: the
+    # brute force can only be larger than the metric, by at most the motion in
+    # 0.1 s (u_max * 0.1 s) plus the sampling spacing.
+    metric = np.array(metrics["obstacle_clearance_min_m"])
+    assert np.all(worst >= metric - 1e-9)
+    assert np.all(worst - metric <= 0.1 * 1.2 + 1e-3)
+
+
+def test_thrust_only_through_rotor_actuators(paper_short_run) -> None:
+    """No mocap bodies, and the scene has one actuator per rotor and no other."""
+    from mjsim.physics import Plant
+
+    scenario, _, _ = paper_short_run
+    plant = Plant(scenario, scenario.payload.mass)
+    assert plant.model.nmocap == 0
+    assert plant.model.nu == 16
+    assert np.all(plant.model.actuator_trntype == mujoco.mjtTrn.mjTRN_SITE)
+    assert not np.any(plant.data.xfrc_applied)
+
+
+def test_physics_run_is_bit_identical_when_repeated() -> None:
+    scenario = load_scenario()
+    first = run_physics(scenario, PhysicsOptions(duration=1.0))
+    second = run_physics(scenario, PhysicsOptions(duration=1.0))
+    a, b = first.arrays(), second.arrays()
+    assert a.keys() == b.keys()
+    for name in a:
+        assert np.array_equal(a[name], b[name]), name
+
+
+def test_paper_exact_realization_runs_the_qp_on_the_measured_state() -> None:
+    """With --paper-exact the QP sees the MuJoCo hardpoints themselves."""
+    scenario = load_scenario()
+    log = run_physics(scenario, PhysicsOptions(duration=0.5, with_safety=False))
+    assert str(log.extra["guidance_input"]) == "measured"
+    np.testing.assert_array_equal(log.extra["reference"], log.p)
+    np.testing.assert_array_equal(log.p, log.extra["hardpoints"][..., :2])
+
+
+@pytest.mark.slow
+def test_paper_full_run_meets_every_invariant() -> None:
+    scenario = load_scenario()
+    log = run_physics(scenario, PhysicsOptions(record_state=False))
+    metrics = compute_metrics(log, scenario)
+    assert not metrics["unstable"], log.events
+    assert metrics["collisions"] == 0
+    assert min(metrics["obstacle_clearance_min_m"]) > 0
+    assert metrics["edge_length_drift_max_m"] <= 1e-3
+    assert scenario.guidance.delta_min <= metrics["diag13_min_m"]
+    assert metrics["diag13_max_m"] <= scenario.guidance.delta_max
+    assert metrics["final_centroid_error_m"] <= 0.1
+    assert metrics["final_standoff_error_m"] <= 0.1
