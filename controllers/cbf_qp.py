@@ -100,6 +100,11 @@ class QpParams:
         obstacle_centers: (M, 2) [m]; obstacle_radii: (M,) [m], already
             inflated by any safety margin.
         vehicle_radius: r_v of the per-vehicle barrier [m]; 0 disables.
+        barrier_linear_gain: kappa [1/s] of an extra linear class-K term in
+            the obstacle and vehicle rows, bound gamma h^3 + kappa h. 0 is
+            eq. (18) as printed. The cubic alone has zero slope at h = 0, so a
+            velocity disturbance d holds the state at h = -(d / gamma)^(1/3)
+            inside the boundary; with kappa the offset is about -d / kappa.
     """
 
     edge_length: float
@@ -118,6 +123,7 @@ class QpParams:
     u_max: float = 1.0
     edge_stabilization: float = 0.0
     vehicle_radius: float = 0.0
+    barrier_linear_gain: float = 0.0
 
     @property
     def num_obstacles(self) -> int:
@@ -310,7 +316,7 @@ class CbfQp:
         weights = np.zeros((m_obs, 4))
         points = np.empty((m_obs, 2))
         h_obs = np.empty(m_obs)
-        gamma = prm.gamma
+        gamma, kappa = prm.gamma, prm.barrier_linear_gain
         row = self.row_obstacles.start
         for m, (ox, oy, radius) in enumerate(self._obstacles):
             best = (math.inf, 0, 0.0, 0.0, 0.0)
@@ -336,7 +342,7 @@ class CbfQp:
             for k in range(4):
                 w = weights[m, k]
                 vals += (-w * nx, -w * ny)
-            upper[row + m] = gamma * h ** 3
+            upper[row + m] = gamma * h ** 3 + kappa * h
 
         # Per-vehicle footprint barriers (safety extension).
         if self._vehicle_rows:
@@ -346,7 +352,8 @@ class CbfQp:
                     dx, dy = xs[k] - ox, ys[k] - oy
                     dist = math.sqrt(dx * dx + dy * dy)
                     vals += (-dx / dist, -dy / dist)
-                    upper[row + 4 * m + k] = gamma * (dist - clear) ** 3
+                    h = dist - clear
+                    upper[row + 4 * m + k] = gamma * h ** 3 + kappa * h
 
         self._A[self._fill_r, self._fill_c] = vals
         return QpResult(

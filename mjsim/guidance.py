@@ -12,7 +12,8 @@ def qp_params(scenario: Scenario, with_safety: bool) -> QpParams:
     Args:
         with_safety: Apply the ``[safety]`` table (obstacle radii inflated by
             ``obstacle_margin``, per-vehicle barriers of radius
-            ``vehicle_radius``). False gives eq. (19) exactly as printed.
+            ``vehicle_radius``, the linear class-K term
+            ``barrier_linear_gain``). False gives eq. (19) exactly as printed.
     """
     g = scenario.guidance
     margin = scenario.safety.obstacle_margin if with_safety else 0.0
@@ -33,4 +34,5 @@ def qp_params(scenario: Scenario, with_safety: bool) -> QpParams:
         u_max=g.u_max,
         edge_stabilization=g.edge_stabilization,
         vehicle_radius=scenario.safety.vehicle_radius if with_safety else 0.0,
+        barrier_linear_gain=scenario.safety.barrier_linear_gain if with_safety else 0.0,
     )

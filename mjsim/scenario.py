@@ -133,13 +133,17 @@ class Safety:
         anchor_bandwidth: Rate at which the reference converges to the
             measured hardpoints [1/s].
         tracking_gain: Position feedback toward the reference [1/s].
+        barrier_linear_gain: kappa of an extra linear term in the obstacle
+            barriers, bound gamma h^3 + kappa h [1/s]: gives the barrier a
+            non-zero slope at h = 0, so disturbances are pushed back.
     """
 
-    obstacle_margin: float = 0.15
-    vehicle_radius: float = 0.0
-    guidance_input: str = "reference"
+    obstacle_margin: float = 0.08
+    vehicle_radius: float = 0.10
+    guidance_input: str = "measured"
     anchor_bandwidth: float = 0.5
     tracking_gain: float = 3.0
+    barrier_linear_gain: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -230,17 +234,19 @@ class Scenario:
 
     def with_overrides(self, **changes: Any) -> "Scenario":
         """A re-validated copy with ``section.key`` overrides, e.g.
-        ``{"payload.mass": 2.0}``."""
-        sections: dict[str, dict[str, Any]] = {}
+        ``{"payload.mass": 2.0}``.
+
+        The copy goes through the same parser as a file (via its TOML form),
+        so an override is checked exactly like the key it replaces.
+        """
+        raw = tomllib.loads(scenario_to_toml(self))
         for dotted, value in changes.items():
             section, _, key = dotted.partition(".")
-            sections.setdefault(section, {})[key] = value
-        updated = self
-        for section, values in sections.items():
-            current = getattr(updated, section)
-            updated = replace(updated, **{section: replace(current, **values)})
-        validate(updated)
-        return updated
+            table = raw.setdefault(section, {}) if key else raw
+            if not isinstance(table, dict):
+                raise ScenarioError(f"{dotted}: cannot override inside {section!r}")
+            table[key or section] = value
+        return parse_scenario(raw, source=self.source)
 
 
 # ---------------------------------------------------------------- writing
@@ -488,6 +494,8 @@ def validate(s: Scenario) -> None:
     _check(sf.anchor_bandwidth >= 0, "safety.anchor_bandwidth", "must be >= 0",
            sf.anchor_bandwidth)
     _check(sf.tracking_gain >= 0, "safety.tracking_gain", "must be >= 0", sf.tracking_gain)
+    _check(sf.barrier_linear_gain >= 0, "safety.barrier_linear_gain", "must be >= 0",
+           sf.barrier_linear_gain)
     _check(s.payload.mass >= 0, "payload.mass", "must be >= 0", s.payload.mass)
 
     f = s.flight
