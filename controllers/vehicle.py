@@ -17,7 +17,7 @@ GRAVITY = 9.81
 
 @dataclass(frozen=True)
 class QuadrotorParams:
-    """One X-configuration quadrotor of the 1.2 kg class (5-inch rotors).
+    """One compact X-configuration quadrotor of the 1.0 kg class (3.5-inch ducted rotors).
 
     Attributes:
         mass: Vehicle mass without payload [kg].
@@ -27,19 +27,20 @@ class QuadrotorParams:
         yaw_moment_coefficient: Reaction torque per unit thrust [N m / N].
         spin_directions: +1 for a counter-clockwise rotor (seen from above),
             -1 for clockwise, for rotors 0..3 at azimuths 45, 135, 225, 315 deg.
-        rotor_radius: Propeller radius [m], used for the vehicle footprint.
+        rotor_radius: Radius of the rotor (duct) collision disc [m], used for
+            the vehicle footprint.
         hardpoint_offset: Depth of the payload hardpoint below the body
             centre [m]; the boom ball joint sits there.
     """
 
-    mass: float = 1.2
-    inertia: tuple[float, float, float] = (0.004, 0.004, 0.005)  # models/quadrotor/README.md
-    arm_length: float = 0.10
-    rotor_max_thrust: float = 12.5
-    yaw_moment_coefficient: float = 0.016
+    mass: float = 1.0
+    inertia: tuple[float, float, float] = (0.002, 0.002, 0.0025)  # models/quadrotor/README.md
+    arm_length: float = 0.075
+    rotor_max_thrust: float = 10.5
+    yaw_moment_coefficient: float = 0.012
     spin_directions: tuple[int, int, int, int] = (1, -1, 1, -1)
-    rotor_radius: float = 0.0635
-    hardpoint_offset: float = 0.08
+    rotor_radius: float = 0.045
+    hardpoint_offset: float = 0.05
 
     @property
     def rotor_positions(self) -> np.ndarray:

@@ -64,8 +64,9 @@ a boom's spin about its own axis (m r^2 = 1.1e-6 kg m^2 at the mass floor)."""
 
 CONNECT_SOLREF = (0.003, 1.0)
 """solref (time constant [s], damping ratio) of the loop-closure ``connect``s.
-Stiffer than MuJoCo's default 0.02 s (which lets a 1 kg ring sag ~0.4 mm);
-3 physics steps at dt = 1 ms. MuJoCo's refsafe raises it to 2 dt for larger dt."""
+MuJoCo's default (0.02 s, with the default solimp) gives 1.8e-4 m of hover
+loop-closure error at 1 kg; this gives < 1e-6 m. 3 physics steps at dt = 1 ms;
+MuJoCo's refsafe raises it to 2 dt for larger dt."""
 
 CONNECT_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 """solimp of the loop-closure ``connect``s: impedance 0.99..0.999 (hard)."""
@@ -92,8 +93,8 @@ MARKER_GROUP = 2
 """Geom group of visual-only markers (target, standoff circle)."""
 
 _STANDOFF_SEGMENTS = 48
-_TOP_CAMERA_FOVY = 45.0  # [deg]
-_TOP_CAMERA_ASPECT = 4.0 / 3.0
+TOP_CAMERA_ASPECT = 4.0 / 3.0
+"""Width / height of the frame the ``top`` camera is sized for (e.g. 640 x 480)."""
 _SCENE_PADDING = 1.0  # [m] around start, obstacles and target
 
 
@@ -150,7 +151,7 @@ class SceneIds:
     floor_geom: int
 
     @classmethod
-    def from_model(cls, model: mujoco.MjModel) -> "SceneIds":
+    def from_model(cls, model: mujoco.MjModel) -> SceneIds:
         """Resolve the names :func:`build_scene` gives; raise ``KeyError`` listing
         the valid names of that kind if one is missing."""
 
@@ -245,7 +246,7 @@ def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.R
 
     p = scenario.formation.array
     d = scenario.edge_length
-    frames, hardpoints, tips = [], [], []
+    hardpoints, tips = [], []
     for k in range(N_UAVS):
         vehicle = mjcf.from_path(str(QUADROTOR_XML))
         vehicle.model = uav_prefix(k)[:-1]
@@ -266,9 +267,8 @@ def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.R
         frame = root.worldbody.attach(vehicle)
         frame.pos = [p[k, 0], p[k, 1], scenario.formation.altitude - hardpoint.pos[2]]
         frame.add("freejoint")
-        frames.append(frame)
 
-    for k, (i, j) in enumerate(EDGES):
+    for k, j in enumerate(EDGES[:, 1]):
         root.equality.add("connect", name=f"loop{k}", site1=tips[k], site2=hardpoints[j],
                           solref=list(CONNECT_SOLREF), solimp=list(CONNECT_SOLIMP))
 
@@ -280,6 +280,8 @@ def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.R
     diagonal.add("site", site=hardpoints[a])
     diagonal.add("site", site=hardpoints[b])
 
+    # Open loop this equilibrium is unstable (each vehicle is an inverted
+    # pendulum about its pinned hardpoint, ~10 1/s); it needs attitude control.
     root.keyframe.add("key", name="hover",
                       ctrl=[hover_thrust(airframe_mass, mass)] * (N_UAVS * ROTORS_PER_UAV))
     return root
@@ -369,7 +371,7 @@ def _add_environment(root: mjcf.RootElement, scenario: Scenario) -> None:
                   conaffinity=ENVIRONMENT_CONAFFINITY)
 
     tx, ty = scenario.target.position
-    marker = dict(contype=0, conaffinity=0, group=MARKER_GROUP)
+    marker = {"contype": 0, "conaffinity": 0, "group": MARKER_GROUP}
     world.add("geom", name="target", type="cylinder", pos=[tx, ty, 0.01], size=[0.08, 0.01],
               rgba=[0.1, 0.8, 0.2, 1.0], **marker)
     world.add("geom", name="target_pole", type="capsule", fromto=[tx, ty, 0, tx, ty, 2.0],
@@ -382,11 +384,12 @@ def _add_environment(root: mjcf.RootElement, scenario: Scenario) -> None:
                   fromto=[ring[s, 0], ring[s, 1], 0.01, ring[s + 1, 0], ring[s + 1, 1], 0.01],
                   size=[0.015], rgba=[0.1, 0.8, 0.2, 0.8], **marker)
 
-    # Top-down view: high enough that the padded bounds fit the vertical fov.
-    tan_half = math.tan(math.radians(_TOP_CAMERA_FOVY) / 2)
-    height = max(half[1] / tan_half, half[0] / (tan_half * _TOP_CAMERA_ASPECT))
-    world.add("camera", name="top", pos=[centre[0], centre[1], height],
-              xyaxes=[1, 0, 0, 0, 1, 0], fovy=_TOP_CAMERA_FOVY)
+    # Top-down orthographic view (a plan, like the paper's figures); for an
+    # orthographic camera fovy is the vertical extent [m].
+    extent = max(2 * half[1], 2 * half[0] / TOP_CAMERA_ASPECT)
+    above = max([o.height for o in scenario.obstacles], default=0.0) + 5.0
+    world.add("camera", name="top", pos=[centre[0], centre[1], above],
+              xyaxes=[1, 0, 0, 0, 1, 0], projection="orthographic", fovy=extent)
 
     # Chase view: behind the start, looking along start -> target; "trackcom"
     # on the world body follows the centre of mass of everything that moves.

@@ -32,7 +32,7 @@ from mjsim.scenario import Scenario, load_scenario
 
 MODEL_DIR = assembly.QUADROTOR_XML.parent
 PARAMS = QuadrotorParams()
-HEAVIEST_PAYLOAD = 4.8  # [kg] total, 1.2 kg per vehicle: the top of the payload sweep
+HEAVIEST_PAYLOAD = 4.0  # [kg] total, 1.0 kg per vehicle: the top of the payload sweep
 
 # Round-off only: quantities that the model stores exactly as configured, or
 # that involve a handful of double-precision operations on O(1) numbers.
@@ -69,9 +69,11 @@ def allocation_inverse(params: QuadrotorParams) -> np.ndarray:
 def level_hold(data: mujoco.MjData, ids: SceneIds, base_thrust: float,
                b_inv: np.ndarray) -> None:
     """Test-only attitude PD (kp 900 1/s^2, kd 60 1/s) on top of a constant
-    per-rotor thrust. Each vehicle in the ring is an inverted pendulum about
-    its hardpoint (growth rate ~10 1/s), so an open-loop hover tips over in
-    about a second; this loop only keeps the bodies level."""
+    per-rotor thrust. The ring pins each vehicle's hardpoint, 0.05 m below
+    its centre of mass, so an open-loop vehicle is an inverted pendulum with
+    growth rate sqrt(m g h / (I + m h^2)) = 10.4 1/s and tips over within
+    about a second; this loop (kp well above m g h / I = 245 1/s^2) only
+    keeps the bodies level."""
     inertia = np.array(PARAMS.inertia)
     for k in range(4):
         q = data.qpos[ids.qpos_adr[k] + 3: ids.qpos_adr[k] + 7]
@@ -117,7 +119,8 @@ def sheared_scenario(paper: Scenario, d24: float) -> Scenario:
     half13 = math.sqrt(d * d - (d24 / 2) ** 2)
     ring = [centre - half13 * u13, centre - d24 / 2 * u24, centre + half13 * u13,
             centre + d24 / 2 * u24]
-    return paper.with_overrides(**{"formation.positions": tuple(tuple(map(float, q)) for q in ring)})
+    positions = tuple((float(q[0]), float(q[1])) for q in ring)
+    return paper.with_overrides(**{"formation.positions": positions})
 
 
 # ---------------------------------------------------------------- compile and step
@@ -135,7 +138,7 @@ def test_standalone_models_step_without_warnings(file_name: str) -> None:
 
 
 def test_assembled_scene_steps_without_warnings(paper_model) -> None:
-    model, ids = paper_model
+    model, _ = paper_model
     data = mujoco.MjData(model)
     # Zero thrust: the whole ring falls 1.5 m onto the floor and lands.
     while data.time < 2.0:
@@ -291,7 +294,7 @@ def test_loop_closure_in_hover(paper: Scenario, payload: float) -> None:
         mujoco.mj_step(model, data)
         worst = max(worst, float(loop_closure_errors(model, data, ids).max()))
     assert_no_warnings(data)
-    assert worst <= 1e-4  # spec; measured ~7e-6 m at 4.8 kg (soft-constraint sag)
+    assert worst <= 1e-4  # spec; measured 7e-7 m at 4.0 kg (soft-constraint sag)
     # Weight share balances exactly, so the ring stays put (1 mm is generous).
     assert np.abs(hardpoint_positions(data, ids) - start).max() < 1e-3
 
@@ -307,7 +310,8 @@ def test_diagonal_tendon_restores_a_compressed_diagonal(paper: Scenario) -> None
     g = paper.guidance
     low, high = model.tendon_range[t]
     assert model.tendon_limited[t]
-    assert low <= math.sqrt(4 * d * d - g.delta_max**2) and high >= math.sqrt(4 * d * d - g.delta_min**2)
+    assert low <= math.sqrt(4 * d * d - g.delta_max**2)
+    assert high >= math.sqrt(4 * d * d - g.delta_min**2)
     assert high <= 2 * d
 
     free_dynamics(model)
@@ -325,7 +329,9 @@ def test_diagonal_tendon_restores_a_compressed_diagonal(paper: Scenario) -> None
     assert push > 0
     while data.time < 0.5:
         mujoco.mj_step(model, data)
-    assert data.ten_length[t] > length + 0.01  # 0.5 s of ~1 N on ~1.5 kg: ~0.1 m
+    # 0.86 N on the ~1.25 kg shear mode for 0.5 s: ~0.09 m by translation alone,
+    # more as the vehicles also pitch about their centres; measured 0.14 m.
+    assert data.ten_length[t] > length + 0.05
     assert_no_warnings(data)
 
 
@@ -349,7 +355,8 @@ def test_ring_is_semi_flexible(paper: Scenario) -> None:
     worst_edge = 0.0
     while data.time < 0.5:
         mujoco.mj_step(model, data)
-        worst_edge = max(worst_edge, float(np.abs(ring_edges_3d(data, ids) - paper.edge_length).max()))
+        edge_error = np.abs(ring_edges_3d(data, ids) - paper.edge_length).max()
+        worst_edge = max(worst_edge, float(edge_error))
     change = data.ten_length[ids.diagonal_tendon] - d24_start
     assert change > 0.1  # ~1 m/s opening rate, slowed by the spring: ~0.3 m
     # Spec 1e-3 m; measured ~1e-6 m. The booms are rigid to solver accuracy.
@@ -389,17 +396,68 @@ def test_obstacle_contact_is_counted(paper: Scenario, paper_model) -> None:
     assert count_obstacle_contacts(model, data, ids) > 0
 
 
+def test_collision_footprint_is_arm_plus_rotor_radius(paper_model) -> None:
+    """The collision geoms reach exactly footprint_radius from the body axis,
+    and only the four rotor discs reach it."""
+    model, ids = paper_model
+    for k in range(4):
+        reach = {}
+        for g in ids.vehicle_geoms[k]:
+            # Every airframe collision geom is axis-aligned in the body frame, so
+            # its horizontal reach follows from position and size alone.
+            np.testing.assert_allclose(model.geom_quat[g], [1, 0, 0, 0], atol=EXACT)
+            pos, size = model.geom_pos[g], model.geom_size[g]
+            if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+                reach[g] = float(np.hypot(abs(pos[0]) + size[0], abs(pos[1]) + size[1]))
+            else:  # cylinder or vertical capsule: a disc of radius size[0]
+                reach[g] = float(np.hypot(pos[0], pos[1]) + size[0])
+        prefix = assembly.uav_prefix(k)
+        props = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}prop{r}")
+                 for r in range(4)]
+        assert set(props) <= set(reach)
+        assert np.all(model.geom_type[props] == mujoco.mjtGeom.mjGEOM_CYLINDER)
+        np.testing.assert_allclose(model.geom_size[props, 0], PARAMS.rotor_radius, rtol=EXACT)
+        # Disc centres on the thrust sites (same body, same frame).
+        np.testing.assert_allclose(model.geom_pos[props], model.site_pos[ids.rotor_sites[k]],
+                                   atol=EXACT)
+        np.testing.assert_allclose([reach[g] for g in props], PARAMS.footprint_radius, rtol=EXACT)
+        others = [reach[g] for g in reach if g not in props]
+        assert max(others) < PARAMS.footprint_radius
+
+
+@pytest.mark.parametrize("gap, touches", [(-0.005, True), (0.005, False)])
+def test_rotor_disc_touching_an_obstacle_is_a_collision(paper: Scenario, paper_model,
+                                                        gap: float, touches: bool) -> None:
+    """Only rotor 0's disc edge reaches the obstacle (5 mm in / 5 mm short)."""
+    model, ids = paper_model
+    data = mujoco.MjData(model)
+    obstacle = paper.obstacles[0]
+    toward = np.array([1.0, 1.0]) / math.sqrt(2)  # rotor 0's azimuth at zero yaw
+    adr = ids.qpos_adr[0]
+    data.qpos[adr:adr + 2] = (np.array(obstacle.center)
+                              - (obstacle.radius + PARAMS.footprint_radius + gap) * toward)
+    mujoco.mj_forward(model, data)
+    assert (count_obstacle_contacts(model, data, ids) > 0) == touches
+    if touches:
+        prop0 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "uav1/prop0")
+        assert prop0 in data.contact.geom[: data.ncon]
+
+
 def test_top_camera_sees_the_scenario(paper: Scenario, paper_model) -> None:
     model, _ = paper_model
     cam = model.camera("top").id
+    assert model.cam_projection[cam] == mujoco.mjtProjection.mjPROJ_ORTHOGRAPHIC
     pos = model.cam_pos[cam]
-    tan_half = math.tan(math.radians(model.cam_fovy[cam]) / 2)
-    half_y = pos[2] * tan_half
-    half_x = half_y * 4 / 3  # a 4:3 frame
-    points = [*paper.formation.positions, paper.target.position,
-              *[o.center for o in paper.obstacles]]
-    for x, y in points:
+    half_y = model.cam_fovy[cam] / 2  # orthographic: fovy is the vertical extent [m]
+    half_x = half_y * assembly.TOP_CAMERA_ASPECT
+    corners = [(x + sx * r, y + sy * r)
+               for (x, y), r in [*[(p, 0.0) for p in paper.formation.positions],
+                                 (paper.target.position, paper.target.standoff_radius),
+                                 *[(o.center, o.radius) for o in paper.obstacles]]
+               for sx in (-1, 1) for sy in (-1, 1)]
+    for x, y in corners:
         assert abs(x - pos[0]) < half_x and abs(y - pos[1]) < half_y
+    assert pos[2] > max(o.height for o in paper.obstacles)  # looks down from above them
     assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "chase") >= 0
 
 
@@ -414,7 +472,9 @@ def test_readback_matches_nominal(paper_model) -> None:
             assert getattr(vehicle, name) == pytest.approx(getattr(PARAMS, name), rel=EXACT)
         assert vehicle.spin_directions == PARAMS.spin_directions
         np.testing.assert_allclose(vehicle.inertia, PARAMS.inertia, rtol=EXACT)
-    assert PARAMS.footprint_radius <= 0.17  # compact: rotor tips within 0.17 m
+    # The paper's gap admits ~0.15 m of polygon margin (PHYSICS_NOTES item 8):
+    # footprint + boom radius must leave some of it for tracking error.
+    assert PARAMS.footprint_radius + assembly.BOOM_RADIUS <= 0.15 - 0.01
 
 
 @pytest.mark.parametrize("field, value", [

@@ -1,0 +1,290 @@
+"""Benchmark (not a test): one control step of eq. (19), CbfQp vs a cvxpy formulation.
+
+:class:`CvxpyQp` writes the same QP the way a research user typically would:
+cvxpy with a ``cp.Parameter`` for every coefficient and bound that changes
+with the state (the problem is DPP, so it is canonicalized once), OSQP as the
+backend with warm starts and the tolerances of ``controllers.cbf_qp``. A
+cvxpy step is "set every parameter from the state in numpy, then
+``problem.solve``"; a CbfQp step is :meth:`CbfQp.solve` (assembly + OSQP).
+Both are timed side by side on the same states in one process.
+
+Run: ``python -m mjsim.bench_qp [scenario.toml]`` (prints JSON). cvxpy is a
+test/bench extra and is imported only when needed.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from controllers.cbf_qp import OSQP_SETTINGS, CbfQp, QpParams
+from controllers.geometry import EDGES, lambda_points
+from mjsim.guidance import qp_params
+from mjsim.scenario import Scenario
+
+CVXPY_STRIDE = 10
+"""Default: cvxpy is timed on every CVXPY_STRIDE-th state (it is the slow side)."""
+
+EDGE_RHS_FLUSH = 1e-12
+"""Edge right-hand sides below this are set to 0 in the cvxpy model [m/s].
+
+Work-around for cvxpy/cvxpy#2235: when only OSQP's ``u`` changes, cvxpy
+updates ``u`` alone, OSQP compares it with its *scaled* ``l`` and rejects
+the whole update when an unchanged, non-zero equality bound disagrees
+after scaling; OSQP then re-solves the previous state and cvxpy reports
+"optimal". The edge rows' -k (|p_ij| - d) is round-off (~1e-16) after the
+runner's projection, so it is often unchanged and non-zero. Flushing it
+changes each row by < 1e-12, far below the 1e-7 solver tolerance."""
+
+FEASIBILITY_TOL = 1e-6
+"""A cvxpy answer violating a row of eq. (19) by more is counted as infeasible."""
+
+
+@dataclass(frozen=True)
+class CvxpySolution:
+    """u (4, 2) [m/s], slack (2,), objective value of eq. (19), cvxpy status."""
+
+    u: np.ndarray
+    slack: np.ndarray
+    objective: float
+    status: str
+
+
+class CvxpyQp:
+    """Eq. (19) in cvxpy with DPP parameters and the OSQP backend.
+
+    Row for row the same constraints as :class:`CbfQp` (see its module
+    docstring), including the per-vehicle rows when ``vehicle_radius > 0``.
+
+    Args:
+        params: QP parameters.
+        solver_options: Passed to ``problem.solve``; defaults match
+            ``controllers.cbf_qp.OSQP_SETTINGS`` (eps 1e-7, no OSQP polish).
+    """
+
+    def __init__(self, params: QpParams, solver_options: dict[str, Any] | None = None) -> None:
+        import cvxpy as cp
+        import osqp
+
+        self._cp = cp
+        self.params = params
+        polish_key = "polish" if int(osqp.__version__.split(".")[0]) < 1 else "polishing"
+        self.solver_options: dict[str, Any] = {
+            "eps_abs": OSQP_SETTINGS["eps_abs"], "eps_rel": OSQP_SETTINGS["eps_rel"],
+            "max_iter": OSQP_SETTINGS["max_iter"], polish_key: False,
+        }
+        self.solver_options.update(solver_options or {})
+        self._centers = np.array(params.obstacle_centers, dtype=float).reshape(-1, 2)
+        self._radii = np.array(params.obstacle_radii, dtype=float)
+        self._target = np.array(params.target, dtype=float)
+        m_obs = params.num_obstacles
+        self._vehicle_rows = params.vehicle_radius > 0 and m_obs > 0
+
+        u = cp.Variable((4, 2), name="u")
+        zeta = cp.Variable(2, name="zeta")
+        self.u, self.zeta = u, zeta
+        self.e_hat = cp.Parameter((4, 2), name="e_hat")
+        self.edge_rhs = cp.Parameter(4, name="edge_rhs")
+        self.g13 = cp.Parameter(2, name="g13")
+        self.shape_ub = cp.Parameter(name="shape_ub")
+        self.p_cT = cp.Parameter(2, name="p_cT")
+        self.clf1_ub = cp.Parameter(name="clf1_ub")
+        self.v1c = cp.Parameter(2, name="v1c")
+        self.clf2_ub = cp.Parameter(name="clf2_ub")
+        self.obs_g = [cp.Parameter((4, 2), name=f"obs_g{m}") for m in range(m_obs)]
+        self.obs_ub = cp.Parameter(m_obs, name="obs_ub") if m_obs else None
+        n_veh = 4 * m_obs if self._vehicle_rows else 0
+        self.veh_n = cp.Parameter((n_veh, 2), name="veh_n") if n_veh else None
+        self.veh_ub = cp.Parameter(n_veh, name="veh_ub") if n_veh else None
+
+        u_sum = cp.sum(u, axis=0)
+        cons = [self.e_hat[r] @ (u[i] - u[j]) == self.edge_rhs[r]
+                for r, (i, j) in enumerate(EDGES.tolist())]
+        cons.append(self.g13 @ (u[0] - u[2]) <= self.shape_ub)
+        cons.append(self.p_cT @ u_sum - zeta[0] <= self.clf1_ub)
+        cons.append(self.v1c @ (u[0] - u_sum / 4) - zeta[1] <= self.clf2_ub)
+        cons += [cp.sum(cp.multiply(g, u)) <= self.obs_ub[m] for m, g in enumerate(self.obs_g)]
+        if n_veh:
+            cons += [self.veh_n[4 * m + k] @ u[k] <= self.veh_ub[4 * m + k]
+                     for m in range(m_obs) for k in range(4)]
+        cons += [u <= params.u_max, u >= -params.u_max]
+        objective = (0.5 * cp.sum_squares(u) + params.w1 * cp.square(zeta[0])
+                     + params.w2 * cp.square(zeta[1]))
+        self.problem = cp.Problem(cp.Minimize(objective), cons)
+        if not self.problem.is_dpp():
+            raise RuntimeError("the cvxpy formulation must be DPP")
+
+    def set_state(self, p: np.ndarray) -> None:
+        """Set every parameter from positions p (4, 2) [m], in numpy."""
+        prm = self.params
+        e = p[EDGES[:, 0]] - p[EDGES[:, 1]]
+        length = np.linalg.norm(e, axis=1)
+        self.e_hat.value = e / length[:, None]
+        rhs = -prm.edge_stabilization * (length - prm.edge_length)
+        rhs[np.abs(rhs) < EDGE_RHS_FLUSH] = 0.0
+        self.edge_rhs.value = rhs
+
+        p13 = p[0] - p[2]
+        d13 = float(np.linalg.norm(p13))
+        h_s = (d13 - prm.delta_min) * (prm.delta_max - d13)
+        self.g13.value = -(prm.delta_min + prm.delta_max - 2.0 * d13) * p13 / d13
+        self.shape_ub.value = prm.eta * h_s**3
+
+        p_c = p.mean(axis=0)
+        p_cT = p_c - self._target
+        self.p_cT.value = p_cT
+        self.clf1_ub.value = -prm.beta_T * float(p_cT @ p_cT)
+        p1c = p[0] - p_c
+        r1c = float(np.linalg.norm(p1c))
+        err = r1c - prm.standoff_radius
+        self.v1c.value = err * p1c / r1c
+        self.clf2_ub.value = -prm.beta_c * err**2
+
+        if self.obs_g:
+            lp = lambda_points(p, self._centers)
+            n = (lp.points - self._centers) / lp.distances[:, None]
+            for m, g in enumerate(self.obs_g):
+                g.value = -lp.weights[m][:, None] * n[m][None, :]
+            self.obs_ub.value = prm.gamma * (lp.distances - self._radii) ** 3
+        if self.veh_n is not None:
+            rel = p[None, :, :] - self._centers[:, None, :]  # (M, 4, 2)
+            dist = np.linalg.norm(rel, axis=2)
+            self.veh_n.value = (-rel / dist[..., None]).reshape(-1, 2)
+            clear = (self._radii + prm.vehicle_radius)[:, None]
+            self.veh_ub.value = (prm.gamma * (dist - clear) ** 3).reshape(-1)
+
+    def solve(self) -> CvxpySolution:
+        """Solve at the last :meth:`set_state` (warm-started, OSQP)."""
+        cp = self._cp
+        self.problem.solve(solver=cp.OSQP, warm_start=True, **self.solver_options)
+        u = self.u.value
+        if u is None:
+            return CvxpySolution(np.full((4, 2), np.nan), np.full(2, np.nan), np.nan,
+                                 str(self.problem.status))
+        return CvxpySolution(np.array(u), np.array(self.zeta.value),
+                             float(self.problem.value), str(self.problem.status))
+
+
+def objective(params: QpParams, u: np.ndarray, slack: np.ndarray) -> float:
+    """1/2 |u|^2 + w1 zeta_1^2 + w2 zeta_2^2, the cost of eq. (19) with Q = I_8."""
+    return float(0.5 * np.sum(u * u) + params.w1 * slack[0] ** 2 + params.w2 * slack[1] ** 2)
+
+
+def violation(qp: CbfQp, p: np.ndarray, u: np.ndarray, slack: np.ndarray) -> float:
+    """Largest violation of the rows of eq. (19) at p by (u, slack) [row units]; nan -> inf."""
+    rows = qp.constraint_rows(p)
+    ax = rows.A @ np.r_[np.ravel(u), slack]
+    worst = max(float(np.max(rows.lower - ax)), float(np.max(ax - rows.upper)))
+    return worst if np.isfinite(worst) else float("inf")
+
+
+def _time_cbf_qp(params: QpParams, states: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """Per-state wall time of CbfQp.solve [us] (after one untimed set-up solve) and costs."""
+    qp = CbfQp(params)
+    qp.solve(states[0])
+    times, costs = np.empty(len(states)), []
+    for k, p in enumerate(states):
+        start = time.perf_counter_ns()
+        result = qp.solve(p)
+        times[k] = (time.perf_counter_ns() - start) * 1e-3
+        costs.append(objective(params, result.u, result.slack))
+    return times, costs
+
+
+def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_STRIDE,
+             with_safety: bool = False) -> dict[str, Any]:
+    """Median time of one control step, CbfQp vs cvxpy, on the same states.
+
+    Each side first solves ``states[0]`` untimed (OSQP set-up, cvxpy's
+    one-off canonicalization), then solves the states in order, warm-started.
+    The garbage collector is off while timing.
+
+    Args:
+        states: Positions, (T, 4, 2) [m], e.g. ``run_kinematic(...).p``.
+        scenario: Supplies the QP parameters (``mjsim.guidance.qp_params``).
+        cvxpy_stride: cvxpy solves ``states[::cvxpy_stride]``.
+        with_safety: Build the QP with the [safety] margins and vehicle rows.
+
+    Returns:
+        JSON-ready dict: ``control_step_median_us`` (CbfQp, every state),
+        ``cvxpy_step_median_us`` (parameter assembly + ``problem.solve``),
+        ``speedup_vs_cvxpy`` (their ratio), the state counts each used,
+        ``control_step_median_us_cvxpy_states`` and ``speedup_same_states``
+        (CbfQp re-timed on exactly cvxpy's states, with the same gaps between
+        warm starts), the largest relative objective difference between the
+        two (over all of cvxpy's states, and over those it solved to
+        "optimal"), how many cvxpy solves were not "optimal" and how many violate a
+        row of eq. (19) by more than FEASIBILITY_TOL.
+    """
+    states = np.asarray(states, dtype=float)
+    params = qp_params(scenario, with_safety)
+    subset = states[::cvxpy_stride]
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    # cvxpy warns on every inexact solve; those are counted in cvxpy_not_optimal.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        try:
+            ours, _ = _time_cbf_qp(params, states)
+            ours_subset, ours_subset_cost = _time_cbf_qp(params, subset)
+            cvx = CvxpyQp(params)
+            cvx.set_state(subset[0])
+            cvx.solve()
+            rows = CbfQp(params)  # only to check cvxpy's answers, outside the timed region
+            theirs, rel_diff, optimal = np.empty(len(subset)), [], []
+            not_optimal = infeasible = 0
+            for k, p in enumerate(subset):
+                start = time.perf_counter_ns()
+                cvx.set_state(p)
+                solution = cvx.solve()
+                theirs[k] = (time.perf_counter_ns() - start) * 1e-3
+                not_optimal += solution.status != "optimal"
+                optimal.append(solution.status == "optimal")
+                infeasible += not violation(rows, p, solution.u, solution.slack) <= FEASIBILITY_TOL
+                ref = ours_subset_cost[k]
+                rel_diff.append(abs(solution.objective - ref) / max(abs(ref), 1e-12))
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+    ours_med = float(np.median(ours))
+    ours_subset_med = float(np.median(ours_subset))
+    theirs_med = float(np.median(theirs))
+    return {
+        "control_step_median_us": ours_med,
+        "cvxpy_step_median_us": theirs_med,
+        "speedup_vs_cvxpy": theirs_med / ours_med,
+        "states_cbf_qp": len(states),
+        "states_cvxpy": len(subset),
+        "cvxpy_stride": int(cvxpy_stride),
+        "control_step_median_us_cvxpy_states": ours_subset_med,
+        "speedup_same_states": theirs_med / ours_subset_med,
+        "objective_max_rel_diff": float(np.nanmax(rel_diff)),
+        "objective_max_rel_diff_optimal": float(np.max(np.asarray(rel_diff)[optimal],
+                                                       initial=0.0)),
+        "cvxpy_not_optimal": int(not_optimal),
+        "cvxpy_infeasible": int(infeasible),
+        "with_safety": bool(with_safety),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Benchmark on the states of a kinematic run of the scenario (paper by default)."""
+    from mjsim.kinematic import run_kinematic
+    from mjsim.scenario import load_scenario
+
+    argv = sys.argv[1:] if argv is None else argv
+    scenario = load_scenario(argv[0] if argv else None)
+    log = run_kinematic(scenario)
+    print(json.dumps(bench_qp(log.p, scenario), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,449 @@
+"""The eq. (19) QP against independent maths: finite differences, a second solver, Theorem 4.
+
+Every barrier and Lyapunov function is written out below from the paper
+(eqs. (6), (8)-(10), (17)) with the reading notes' mean-centroid fix, and
+differentiated numerically along p_dot = u; the rows' u-parts must match.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import osqp
+import pytest
+
+from controllers.cbf_qp import CbfQp, QpParams
+from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
+from mjsim.guidance import qp_params
+from mjsim.runlog import RunLog
+from mjsim.scenario import Scenario
+
+FEAS_TOL = 1e-6  # [row units] the documented acceptance bound, cbf_qp.FEASIBILITY_TOL
+FD_EPS = 1e-5  # [s] central-difference step along p_dot = u
+PAPER_SQUARE = np.array([[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]])
+
+
+def fd_tol(f0: float) -> float:
+    """Allowed |row - central difference| for a function of size f0.
+
+    Truncation is FD_EPS^2 / 6 |f'''| ~ 1e-10 * |f'''| (|u| ~ 1, f''' <~ 1e2
+    at the smallest obstacle distances drawn, ~0.1 m); rounding is
+    ~ 2^-52 |f| / FD_EPS ~ 2e-11 |f|. 1e-7 (1 + |f|) keeps a >100x margin.
+    """
+    return 1e-7 * (1.0 + abs(f0))
+
+
+# ---------------------------------------------------------------- states
+
+
+def rhombus(d: float, diag13: float, angle: float, center: np.ndarray) -> np.ndarray:
+    """Rhombus 1-2-3-4 with side d and |p_13| = diag13, (4, 2) [m]."""
+    h13, h24 = diag13 / 2, np.sqrt(d**2 - diag13**2 / 4)
+    local = np.array([[-h13, 0.0], [0.0, -h24], [h13, 0.0], [0.0, h24]])
+    c, s = np.cos(angle), np.sin(angle)
+    return local @ np.array([[c, s], [-s, c]]) + center
+
+
+def fd_states(rng: np.random.Generator, prm: QpParams, n: int) -> list[np.ndarray]:
+    """The paper square, then rhombi in the workspace with vertex noise (breaks h_d = 0)."""
+    states = [PAPER_SQUARE.copy()]
+    while len(states) < n:
+        p = rhombus(prm.edge_length, rng.uniform(prm.delta_min + 0.05, prm.delta_max - 0.05),
+                    rng.uniform(0, 2 * np.pi), rng.uniform([1, 1], [11, 7]))
+        p = p + rng.normal(0.0, 0.05, p.shape)
+        # Keep every distance the FD differentiates >= 0.1 m from a singularity.
+        rel = p[None] - np.array(prm.obstacle_centers)[:, None]
+        if np.min(np.linalg.norm(rel, axis=2)) > 0.1 and np.min(
+                np.abs(signed_distance_to_polygon(p, np.array(prm.obstacle_centers)))) > 0.1:
+            states.append(p)
+    return states
+
+
+def safe_states(rng: np.random.Generator, prm: QpParams, n: int) -> list[np.ndarray]:
+    """Random states in the safe set of eq. (19): h_d = 0, h_s > 0, every h > 0.
+
+    With vehicle_radius > 0 the per-vehicle barriers are positive too.
+    """
+    centers = np.array(prm.obstacle_centers).reshape(-1, 2)
+    radii = np.array(prm.obstacle_radii)
+    states = []
+    while len(states) < n:
+        p = rhombus(prm.edge_length, rng.uniform(prm.delta_min + 0.01, prm.delta_max - 0.01),
+                    rng.uniform(0, 2 * np.pi), rng.uniform([0, 0], [12, 8]))
+        if len(radii):
+            if np.min(signed_distance_to_polygon(p, centers) - radii) <= 0.01:
+                continue
+            vehicle = np.linalg.norm(p[None] - centers[:, None], axis=2) - radii[:, None]
+            if np.min(vehicle) <= prm.vehicle_radius + 0.01:
+                continue
+        states.append(p)
+    return states
+
+
+@pytest.fixture(scope="module")
+def params(paper: Scenario) -> QpParams:
+    """Eq. (19) as printed for Section IV, with the scenario's edge stabilization k = 2."""
+    return qp_params(paper, with_safety=False)
+
+
+@pytest.fixture(scope="module")
+def safety_params(paper: Scenario) -> QpParams:
+    """With the [safety] obstacle margin and per-vehicle rows of r_v = 0.17 m (set here,
+    so that the vehicle rows are tested whatever the scenario's default)."""
+    return replace(qp_params(paper, with_safety=True), vehicle_radius=0.17)
+
+
+# ---------------------------------------------------------------- the functions
+
+
+def norm(v: np.ndarray) -> float:
+    return float(np.sqrt(v @ v))
+
+
+def h_shape(p: np.ndarray, prm: QpParams) -> float:
+    """Eq. (6)."""
+    r = norm(p[0] - p[2])
+    return (r - prm.delta_min) * (prm.delta_max - r)
+
+
+def U1(p: np.ndarray, prm: QpParams) -> float:
+    """|p_c - p_T|^2 / 2 with the mean centroid."""
+    return 0.5 * float(np.sum((p.mean(axis=0) - np.array(prm.target)) ** 2))
+
+
+def U2(p: np.ndarray, prm: QpParams) -> float:
+    """(|p_1c| - R)^2 / 2 with the mean centroid."""
+    return 0.5 * (norm(p[0] - p.mean(axis=0)) - prm.standoff_radius) ** 2
+
+
+def h_obstacle_fixed(p: np.ndarray, lam: np.ndarray, center: np.ndarray, radius: float) -> float:
+    """Eq. (10) for a fixed lambda: |sum_k lambda_k p_k - p_o| - R_o."""
+    return norm(lam @ p - center) - radius
+
+
+def central_difference(f, p: np.ndarray, u: np.ndarray) -> float:
+    return (f(p + FD_EPS * u) - f(p - FD_EPS * u)) / (2 * FD_EPS)
+
+
+def row_derivatives(p: np.ndarray, prm: QpParams) -> dict[str, object]:
+    """Row name -> the function whose d/dt along p_dot = u the row's u-part must equal."""
+    centers = np.array(prm.obstacle_centers).reshape(-1, 2)
+    lam = lambda_points(p, centers).weights
+    funcs: dict[str, object] = {}
+    for i, j in EDGES.tolist():
+        funcs[f"edge({i + 1},{j + 1})"] = lambda q, i=i, j=j: norm(q[i] - q[j])
+    funcs["shape"] = lambda q: -h_shape(q, prm)
+    funcs["clf_target"] = lambda q: 4.0 * U1(q, prm)
+    funcs["clf_circle"] = lambda q: U2(q, prm)
+    for m, (c, r) in enumerate(zip(centers, prm.obstacle_radii)):
+        funcs[f"obstacle{m + 1}"] = lambda q, m=m, c=c, r=r: -h_obstacle_fixed(q, lam[m], c, r)
+    if prm.vehicle_radius > 0:
+        for m, c in enumerate(centers):
+            for k in range(4):
+                funcs[f"vehicle{k + 1}_obstacle{m + 1}"] = lambda q, k=k, c=c: -norm(q[k] - c)
+    return funcs
+
+
+# ---------------------------------------------------------------- rows vs FD
+
+
+@pytest.mark.parametrize("which", ["plain", "safety"])
+def test_rows_are_time_derivatives(which: str, params: QpParams,
+                                   safety_params: QpParams) -> None:
+    prm = params if which == "plain" else safety_params
+    qp = CbfQp(prm)
+    rng = np.random.default_rng(42)
+    checked = set()
+    for p in fd_states(rng, prm, 30):
+        rows = qp.constraint_rows(p)
+        funcs = row_derivatives(p, prm)
+        assert set(funcs) | {n for n in rows.names if n.startswith("box")} == set(rows.names)
+        for _ in range(3):
+            u = rng.uniform(-1, 1, (4, 2))
+            for r, name in enumerate(rows.names):
+                if name.startswith("box"):
+                    continue
+                f = funcs[name]
+                deriv = central_difference(f, p, u)
+                assert rows.A[r, :8] @ u.ravel() == pytest.approx(deriv, abs=fd_tol(f(p))), name
+                checked.add(name)
+    assert checked == {n for n in rows.names if not n.startswith("box")}
+
+
+def test_obstacle_rows_match_the_true_min_distance_derivative(params: QpParams) -> None:
+    """Danskin: where the closest boundary point is unique, d/dt of h_lambda* (lambda*
+    re-optimized) equals the fixed-lambda derivative, so the row is -dh_lambda*/dt."""
+    qp = CbfQp(params)
+    centers = np.array(params.obstacle_centers)
+    rng = np.random.default_rng(9)
+    for p in fd_states(rng, params, 20):
+        rows = qp.constraint_rows(p)
+        for m in range(params.num_obstacles):
+            if signed_distance_to_polygon(p, centers[m]) <= 0:
+                continue  # the centre inside the polygon is outside the safe set
+
+            def h_true(q: np.ndarray, m: int = m) -> float:
+                return float(lambda_points(q, centers[m:m + 1]).distances[0]
+                             - params.obstacle_radii[m])
+
+            u = rng.uniform(-1, 1, (4, 2))
+            row = rows.A[qp.row_obstacles.start + m, :8] @ u.ravel()
+            assert row == pytest.approx(-central_difference(h_true, p, u), abs=fd_tol(h_true(p)))
+
+
+def test_row_bounds_and_slack_columns(params: QpParams, safety_params: QpParams) -> None:
+    rng = np.random.default_rng(5)
+    for prm in (params, safety_params):
+        qp = CbfQp(prm)
+        centers = np.array(prm.obstacle_centers)
+        radii = np.array(prm.obstacle_radii)
+        for p in fd_states(rng, prm, 10):
+            rows = qp.constraint_rows(p)
+            A, lo, up = rows.A, rows.lower, rows.upper
+            rtol = 1e-12  # [-] same formulas, different operation order: a few ulps
+            # Edges: equality, rhs -k (|p_ij| - d).
+            for r, (i, j) in enumerate(EDGES.tolist()):
+                rhs = -prm.edge_stabilization * (norm(p[i] - p[j]) - prm.edge_length)
+                assert lo[r] == up[r] == pytest.approx(rhs, rel=rtol, abs=1e-15)
+            assert up[qp.row_shape] == pytest.approx(prm.eta * h_shape(p, prm) ** 3, rel=rtol)
+            assert lo[qp.row_shape] == -np.inf
+            p_cT = p.mean(axis=0) - np.array(prm.target)
+            assert up[qp.row_clf_target] == pytest.approx(-prm.beta_T * p_cT @ p_cT, rel=rtol)
+            err = norm(p[0] - p.mean(axis=0)) - prm.standoff_radius
+            assert up[qp.row_clf_circle] == pytest.approx(-prm.beta_c * err**2, rel=rtol)
+            # Slack columns: -1 on its own CLF row, 0 everywhere else.
+            expected_slack = np.zeros((qp.num_rows, 2))
+            expected_slack[qp.row_clf_target, 0] = expected_slack[qp.row_clf_circle, 1] = -1.0
+            np.testing.assert_array_equal(A[:, 8:], expected_slack)
+            # Obstacles: gamma h^3 with h from lambda*.
+            h = lambda_points(p, centers).distances - radii
+            np.testing.assert_allclose(up[qp.row_obstacles], prm.gamma * h**3, rtol=1e-10)
+            assert np.all(lo[qp.row_obstacles] == -np.inf)
+            if prm.vehicle_radius > 0:
+                dist = np.linalg.norm(p[None] - centers[:, None], axis=2)  # (M, 4)
+                hv = (dist - radii[:, None] - prm.vehicle_radius).ravel()
+                np.testing.assert_allclose(up[qp.row_vehicles], prm.gamma * hv**3, rtol=1e-10)
+            # Box: identity on u, +-u_max.
+            np.testing.assert_array_equal(A[qp.row_box], np.c_[np.eye(8), np.zeros((8, 2))])
+            np.testing.assert_array_equal(lo[qp.row_box], -prm.u_max)
+            np.testing.assert_array_equal(up[qp.row_box], prm.u_max)
+            # Only the edge and box rows have a lower bound.
+            has_lower = np.isfinite(lo)
+            expected = np.zeros(qp.num_rows, dtype=bool)
+            expected[qp.row_edges] = expected[qp.row_box] = True
+            np.testing.assert_array_equal(has_lower, expected)
+
+
+def test_result_barriers_and_lambda_points(params: QpParams) -> None:
+    """QpResult's h and lambda* (the QP's own float loop) vs geometry.lambda_points."""
+    qp = CbfQp(params)
+    centers = np.array(params.obstacle_centers)
+    for p in fd_states(np.random.default_rng(1), params, 15):
+        result = qp.solve(p)
+        lp = lambda_points(p, centers)
+        np.testing.assert_allclose(result.lambda_weights, lp.weights, atol=1e-12)
+        np.testing.assert_allclose(result.lambda_points, lp.points, atol=1e-12)
+        h_ref = lp.distances - np.array(params.obstacle_radii)
+        np.testing.assert_allclose(result.h_obstacle, h_ref, atol=1e-12)
+        assert result.h_shape == pytest.approx(h_shape(p, params), rel=1e-12)
+
+
+# ---------------------------------------------------------------- feasibility
+
+
+def violation(qp: CbfQp, p: np.ndarray, u: np.ndarray, slack: np.ndarray) -> float:
+    rows = qp.constraint_rows(p)
+    ax = rows.A @ np.r_[u.ravel(), slack]
+    return max(float(np.max(rows.lower - ax)), float(np.max(ax - rows.upper)))
+
+
+def test_paper_run_solutions_satisfy_every_row(paper_log: RunLog, params: QpParams) -> None:
+    """The logged (u, zeta) of every step of the 100 s run meet every row at that state."""
+    qp = CbfQp(params)
+    assert not paper_log.qp_fallback.any()
+    worst = max(violation(qp, p, u, z) for p, u, z in zip(paper_log.p, paper_log.u,
+                                                          paper_log.slack))
+    assert worst <= FEAS_TOL
+
+
+@pytest.mark.parametrize("which", ["plain", "safety"])
+def test_random_safe_states_solve_feasibly(which: str, params: QpParams,
+                                           safety_params: QpParams) -> None:
+    prm = params if which == "plain" else safety_params
+    states = safe_states(np.random.default_rng(17), prm, 60)
+    warm = CbfQp(prm)
+    for p in states:
+        for qp in (warm, CbfQp(prm)):  # warm-started across unrelated states, and cold
+            result = qp.solve(p)
+            assert not result.fallback, result.status
+            assert violation(qp, p, result.u, result.slack) <= FEAS_TOL
+    assert warm.failures == 0
+
+
+# ---------------------------------------------------------------- optimality
+
+
+def clarabel_reference(qp: CbfQp, p: np.ndarray) -> tuple[float, np.ndarray]:
+    """(objective, x) of the same rows solved by CLARABEL through cvxpy, tight tolerances."""
+    cp = pytest.importorskip("cvxpy")
+    rows = qp.constraint_rows(p)
+    prm = qp.params
+    x = cp.Variable(10)
+    fu, fl = np.isfinite(rows.upper), np.isfinite(rows.lower)
+    cons = [rows.A[fu] @ x <= rows.upper[fu], rows.A[fl] @ x >= rows.lower[fl]]
+    cost = 0.5 * cp.sum_squares(x[:8]) + prm.w1 * cp.square(x[8]) + prm.w2 * cp.square(x[9])
+    problem = cp.Problem(cp.Minimize(cost), cons)
+    problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    assert problem.status == "optimal"
+    return float(problem.value), np.asarray(x.value)
+
+
+def objective(prm: QpParams, u: np.ndarray, slack: np.ndarray) -> float:
+    return float(0.5 * np.sum(u**2) + prm.w1 * slack[0] ** 2 + prm.w2 * slack[1] ** 2)
+
+
+def test_objective_matches_clarabel_on_the_paper_run(paper_log: RunLog, params: QpParams) -> None:
+    """Far from the target the CLF slacks dominate the cost and the problem is nearly
+    an LP in u: many u give almost the same cost, so u itself is poorly determined
+    there. The objective and feasibility are compared everywhere; u only where
+    |p_cT| < 0.5 m, where the quadratic u-term dominates and the QP is well conditioned."""
+    qp = CbfQp(params)
+    near_target = 0
+    for k in np.linspace(0, len(paper_log.t) - 1, 30).astype(int):
+        p = paper_log.p[k]
+        f_ref, x_ref = clarabel_reference(qp, p)
+        f_ours = objective(params, paper_log.u[k], paper_log.slack[k])
+        # 1e-4 relative: OSQP stops at eps 1e-7 on rows of size up to ~1e2; the
+        # observed agreement is ~1e-6. 1e-12 absolute covers a vanishing cost.
+        assert f_ours == pytest.approx(f_ref, rel=1e-4, abs=1e-12), k
+        # The reference is itself feasible for our rows (so both solve one problem).
+        assert violation(qp, p, x_ref[:8].reshape(4, 2), x_ref[8:]) <= 1e-9
+        if np.linalg.norm(p.mean(axis=0) - np.array(params.target)) < 0.5:
+            near_target += 1
+            # 1e-6 [m/s]: OSQP's eps 1e-7 over a Hessian with eigenvalues 1..16.
+            np.testing.assert_allclose(paper_log.u[k].ravel(), x_ref[:8], atol=1e-6)
+    assert near_target >= 10
+
+
+# ---------------------------------------------------------------- Theorem 4 and fallback
+
+
+def theorem4_point(p: np.ndarray, prm: QpParams) -> np.ndarray:
+    """u = 0, zeta_1 = beta_T |p_cT|^2, zeta_2 = beta_c (|p_1c| - R)^2 (proof of Theorem 4)."""
+    p_cT = p.mean(axis=0) - np.array(prm.target)
+    err = norm(p[0] - p.mean(axis=0)) - prm.standoff_radius
+    return np.r_[np.zeros(8), prm.beta_T * p_cT @ p_cT, prm.beta_c * err**2]
+
+
+def test_theorem4_zero_input_is_feasible(paper_log: RunLog, params: QpParams,
+                                         safety_params: QpParams) -> None:
+    # 1e-12: the only non-zero residual is the edge rows' -k (|p_ij| - d), which is
+    # round-off (~1e-15 m) in safe states (h_d = 0).
+    tol = 1e-12
+    cases = [(params, paper_log.p[::50]),
+             (params, safe_states(np.random.default_rng(3), params, 50)),
+             (safety_params, safe_states(np.random.default_rng(4), safety_params, 50))]
+    for prm, states in cases:
+        qp = CbfQp(prm)
+        for p in states:
+            rows = qp.constraint_rows(p)
+            ax = rows.A @ theorem4_point(p, prm)
+            assert np.all(ax <= rows.upper + tol) and np.all(ax >= rows.lower - tol)
+
+
+def fake_solution(status_val: osqp.SolverStatus, status: str, x: np.ndarray,
+                  y: np.ndarray) -> SimpleNamespace:
+    return SimpleNamespace(x=x, y=y, info=SimpleNamespace(status_val=status_val,
+                                                          status=status, iter=25))
+
+
+@pytest.mark.parametrize("status_val, status, x", [
+    (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, "primal infeasible", np.zeros(10)),
+    (osqp.SolverStatus.OSQP_SOLVED, "solved", np.full(10, np.nan)),
+    (osqp.SolverStatus.OSQP_NON_CVX, "problem non convex", np.full(10, 3.0)),
+])
+def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params: QpParams,
+                                         status_val, status, x) -> None:
+    qp = CbfQp(params)
+    qp.solve(PAPER_SQUARE)  # a real solve first: OSQP is set up and warm
+    before = (qp.failures, qp.refinements, qp.resetups, qp.solves)
+    y = np.zeros(qp.num_rows)
+    monkeypatch.setattr(osqp.OSQP, "solve",
+                        lambda self, raise_error=None: fake_solution(status_val, status, x, y))
+    result = qp.solve(PAPER_SQUARE)
+    assert result.fallback
+    np.testing.assert_array_equal(result.u, 0.0)
+    assert (qp.failures, qp.refinements, qp.resetups, qp.solves) == (
+        before[0] + 1, before[1] + 1, before[2] + 1, before[3] + 1)
+    assert status in result.status and "not certified" in result.status
+    # Barrier values are still reported for the log.
+    assert result.h_obstacle.shape == (3,) and np.all(result.h_obstacle > 0)
+    monkeypatch.undo()
+    recovered = qp.solve(PAPER_SQUARE)
+    assert not recovered.fallback and qp.failures == before[0] + 1
+
+
+def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.MonkeyPatch,
+                                                            params: QpParams) -> None:
+    """OSQP says "solved" but x violates the rows: the result is either the fallback or a
+    point that meets every row (the polish step may recover one); never the garbage."""
+    qp = CbfQp(params)
+    qp.solve(PAPER_SQUARE)
+    garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
+    monkeypatch.setattr(osqp.OSQP, "solve", lambda self, raise_error=None: fake_solution(
+        osqp.SolverStatus.OSQP_SOLVED, "solved", garbage, np.zeros(qp.num_rows)))
+    result = qp.solve(PAPER_SQUARE)
+    if result.fallback:
+        np.testing.assert_array_equal(result.u, 0.0)
+    else:
+        assert violation(qp, PAPER_SQUARE, result.u, result.slack) <= FEAS_TOL
+        assert not np.allclose(result.u, 5.0)
+
+
+def test_refinement_recovers_a_single_failed_solve(monkeypatch: pytest.MonkeyPatch,
+                                                   params: QpParams) -> None:
+    qp = CbfQp(params)
+    qp.solve(PAPER_SQUARE)
+    real_solve = osqp.OSQP.solve
+    calls = {"n": 0}
+
+    def fail_once(self, raise_error=None):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            return fake_solution(osqp.SolverStatus.OSQP_MAX_ITER_REACHED, "maximum iterations "
+                                 "reached", np.full(10, np.nan), np.zeros(qp.num_rows))
+        return real_solve(self, raise_error=raise_error)
+
+    monkeypatch.setattr(osqp.OSQP, "solve", fail_once)
+    result = qp.solve(PAPER_SQUARE)
+    assert not result.fallback and qp.failures == 0 and qp.refinements == 1
+    assert violation(qp, PAPER_SQUARE, result.u, result.slack) <= FEAS_TOL
+
+
+# ---------------------------------------------------------------- the benchmark's cvxpy model
+
+
+@pytest.mark.parametrize("which", ["plain", "safety"])
+def test_bench_cvxpy_formulation_matches(which: str, paper_log: RunLog, params: QpParams,
+                                         safety_params: QpParams) -> None:
+    """mjsim.bench_qp's cvxpy model is the same QP: equal objective on a few states."""
+    pytest.importorskip("cvxpy")
+    from mjsim.bench_qp import CvxpyQp
+
+    prm = params if which == "plain" else safety_params
+    states = (list(paper_log.p[[0, 300, 600, 2000, 9000]]) if which == "plain"
+              else safe_states(np.random.default_rng(8), prm, 5))
+    qp, model = CbfQp(prm), CvxpyQp(prm, {"max_iter": 50_000})
+    for p in states:
+        ours = qp.solve(p)
+        model.set_state(p)
+        theirs = model.solve()
+        assert theirs.status == "optimal"
+        f_ours = objective(prm, ours.u, ours.slack)
+        # Same 1e-4 relative bound as against CLARABEL: both stop at OSQP eps 1e-7.
+        assert theirs.objective == pytest.approx(f_ours, rel=1e-4, abs=1e-12)
+        # OSQP's stopping test allows eps_abs + eps_rel |A x| ~ 1e-7 (1 + 1e2) on the
+        # CLF rows far from the target; cvxpy does not polish, so 2e-5 here.
+        assert violation(qp, p, theirs.u, theirs.slack) <= 2e-5

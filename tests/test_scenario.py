@@ -1,0 +1,312 @@
+"""Scenario loading: the shipped paper file, and one row per kind of bad input.
+
+Each bad file is written to tmp_path from a mapping (a small TOML writer is
+below), so that every row states exactly the change it makes and the one-line
+message it expects.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mjsim.scenario import ScenarioError, load_scenario, parse_scenario
+
+PAPER_POSITIONS = [[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]]
+BASE: dict[str, Any] = {
+    "name": "base",
+    "formation": {"positions": PAPER_POSITIONS, "altitude": 1.5},
+    "target": {"position": [10.0, 4.0], "standoff_radius": math.sqrt(2.0)},
+    "obstacles": [{"center": [6.0, 5.6], "radius": 0.5}, {"center": [7.5, 4.0], "radius": 0.5},
+                  {"center": [6.0, 1.5], "radius": 1.0}],
+    "guidance": {"eta": 5.0, "delta_min": 1.0, "delta_max": 3.87, "control_rate": 100.0},
+    "sim": {"duration": 100.0, "timestep": 0.001},
+}
+
+
+# ---------------------------------------------------------------- a minimal TOML writer
+
+
+def toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else ("inf" if value == math.inf else
+                                                 "-inf" if value == -math.inf else repr(value))
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    raise TypeError(value)
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    lines = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, (dict, list))
+             or (isinstance(v, list) and not (v and isinstance(v[0], dict)))]
+    for key, value in data.items():
+        if isinstance(value, dict):
+            lines.append(f"\n[{key}]")
+            lines += [f"{k} = {toml_value(v)}" for k, v in value.items()]
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            for entry in value:
+                lines.append(f"\n[[{key}]]")
+                lines += [f"{k} = {toml_value(v)}" for k, v in entry.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write(tmp_path: Path, data: dict[str, Any], name: str = "case.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(to_toml(data), encoding="utf-8")
+    return path
+
+
+def changed(path: str, value: Any) -> dict[str, Any]:
+    """BASE with one dotted key set (``obstacles.0.radius``); value DELETE removes it."""
+    data = copy.deepcopy(BASE)
+    *parents, leaf = path.split(".")
+    node: Any = data
+    for part in parents:
+        node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
+    if value is DELETE:
+        del node[leaf]
+    else:
+        node[leaf] = value
+    return data
+
+
+DELETE = object()
+
+
+# ---------------------------------------------------------------- the paper file
+
+
+def test_paper_scenario_has_section_iv_values() -> None:
+    s = load_scenario()
+    np.testing.assert_array_equal(s.formation.array, PAPER_POSITIONS)
+    assert s.edge_length == pytest.approx(2.0, abs=1e-15)  # exact inputs; 1e-15 covers sqrt
+    assert s.target.position == (10.0, 4.0)
+    assert s.target.standoff_radius == pytest.approx(math.sqrt(2.0), rel=1e-15)
+    assert [(o.center, o.radius) for o in s.obstacles] == [
+        ((6.0, 5.6), 0.5), ((7.5, 4.0), 0.5), ((6.0, 1.5), 1.0)]
+    g = s.guidance
+    assert (g.eta, g.delta_min, g.delta_max, g.beta_T, g.beta_c, g.w1, g.w2, g.gamma, g.u_max) == (
+        5.0, 1.0, 3.87, 2.0, 2.0, 2.0, 4.0, 10.0, 1.0)
+    assert s.sim.duration == 100.0
+    assert s.control_substeps == round(1.0 / (g.control_rate * s.sim.timestep))
+    # delta_max = 3.87 ~ sqrt(15): the rhombus of side 2 with |p_24| = delta_min = 1.
+    assert g.delta_max == pytest.approx(math.sqrt(4 * 2.0**2 - g.delta_min**2), abs=0.003)
+
+
+def test_base_mapping_is_valid(tmp_path: Path) -> None:
+    s = load_scenario(write(tmp_path, BASE))
+    assert s.name == "base" and len(s.obstacles) == 3
+    assert s.source == str(tmp_path / "case.toml")
+
+
+# ---------------------------------------------------------------- bad inputs
+
+BOWTIE = [PAPER_POSITIONS[i] for i in (0, 2, 1, 3)]
+DART = [[0.0, 0.0], [2.0, 1.0], [4.0, 0.0], [2.0, 3.0]]
+RECT_1E5 = [[1.0, 5.00001], [1.0, 3.0], [3.0, 3.0], [3.0, 5.00001]]  # spread 1e-5 m
+
+BAD_CASES = [
+    # (id, mapping, expected key prefix, exact message fragment)
+    ("unknown-top", changed("colour", "red"), "colour", "colour: unknown key (value 'red')"),
+    ("unknown-table", changed("guidance.etta", 5.0), "guidance.etta",
+     "guidance.etta: unknown key (value 5.0)"),
+    ("unknown-obstacle-key", changed("obstacles.1.radious", 0.5), "obstacles[1].radious",
+     "obstacles[1].radious: unknown key (value 0.5)"),
+    ("unknown-section", changed("physics", {"g": 9.81}), "physics",
+     "physics: unknown key (value {'g': 9.81})"),
+    ("missing-target", changed("target", DELETE), "target", "target: missing required key"),
+    ("missing-radius", changed("obstacles.0.radius", DELETE), "obstacles[0].radius",
+     "obstacles[0].radius: missing required key"),
+    ("type-string", changed("guidance.eta", "five"), "guidance.eta",
+     "guidance.eta: expected a number, got 'five'"),
+    ("type-bool", changed("guidance.gamma", True), "guidance.gamma",
+     "guidance.gamma: expected a number, got True"),
+    ("type-table", changed("target", 3.0), "target", "target: expected a table, got 3.0"),
+    ("type-point", changed("target.position", 10.0), "target.position",
+     "target.position: expected an [x, y] pair, got 10.0"),
+    ("nan", changed("guidance.eta", math.nan), "guidance.eta",
+     "guidance.eta: must be finite, got nan"),
+    ("inf", changed("target.position", [math.inf, 4.0]), "target.position[0]",
+     "target.position[0]: must be finite, got inf"),
+    ("three-points", changed("formation.positions", PAPER_POSITIONS[:3]), "formation.positions",
+     "formation.positions: expected 4 [x, y] points, got [[1.0, 5.0], [1.0, 3.0], [3.0, 3.0]]"),
+    ("five-points", changed("formation.positions", PAPER_POSITIONS + [[2.0, 6.0]]),
+     "formation.positions", "formation.positions: expected 4 [x, y] points"),
+    ("3d-point", changed("formation.positions", [[1.0, 5.0, 0.0]] + PAPER_POSITIONS[1:]),
+     "formation.positions[0]",
+     "formation.positions[0]: expected an [x, y] pair, got [1.0, 5.0, 0.0]"),
+    ("non-convex", changed("formation.positions", DART), "formation.positions",
+     "formation.positions: must be a convex ring in ring order"),
+    ("bow-tie", changed("formation.positions", BOWTIE), "formation.positions",
+     ("formation.positions: must be a convex ring in ring order (edges 1-2, 2-3, 3-4, 4-1 "
+     "without crossing) (got ((1.0, 5.0), (3.0, 3.0), (1.0, 3.0), (3.0, 5.0)))")),
+    ("coincident", changed("formation.positions", [[1.0, 5.0], [1.0, 5.0], [3.0, 3.0], [3.0, 5.0]]),
+     "formation.positions", "formation.positions: UAV positions must be distinct"),
+    ("unequal-edges", changed("formation.positions", RECT_1E5), "formation.positions",
+     ("formation.positions: edge lengths must agree within 1e-06 m, they are "
+     "[2.00001, 2.0, 2.00001, 2.0]")),
+    ("overlap-obstacle", changed("obstacles.0.center", [3.2, 4.0]), "obstacles[0]",
+     "obstacles[0]: start not in the safe set: the payload polygon is -0.3 m from the obstacle"),
+    ("obstacle-inside-polygon", changed("obstacles", [{"center": [2.0, 4.0], "radius": 0.1}]),
+     "obstacles[0]", "obstacles[0]: start not in the safe set: the payload polygon is -1.1 m"),
+    ("diag13-above", changed("guidance.delta_max", 2.5), "formation.positions",
+     ("formation.positions: start not in the safe set: |p_13| = 2.82843 m is outside "
+     "(guidance.delta_min, guidance.delta_max) = (1.0, 2.5)")),
+    ("diag13-below", changed("guidance.delta_min", 3.0), "formation.positions",
+     "|p_13| = 2.82843 m is outside (guidance.delta_min, guidance.delta_max) = (3.0, 3.87)"),
+    ("delta-min-ge-max", changed("guidance.delta_min", 3.87), "guidance.delta_min",
+     "guidance.delta_min: must be < guidance.delta_max = 3.87 (got 3.87)"),
+    ("delta-max-ge-2d", changed("guidance.delta_max", 4.0), "guidance.delta_max",
+     "guidance.delta_max: must be < 2 d = 4.0 m (got 4.0)"),
+    ("delta-min-zero", changed("guidance.delta_min", 0.0), "guidance.delta_min",
+     "guidance.delta_min: must be positive (got 0.0)"),
+    ("delta-min-negative", changed("guidance.delta_min", -1.0), "guidance.delta_min",
+     "guidance.delta_min: must be positive (got -1.0)"),
+    ("eta-zero", changed("guidance.eta", 0.0), "guidance.eta",
+     "guidance.eta: must be positive (got 0.0)"),
+    ("gamma-negative", changed("guidance.gamma", -10.0), "guidance.gamma",
+     "guidance.gamma: must be positive (got -10.0)"),
+    ("beta-zero", changed("guidance.beta_T", 0), "guidance.beta_T",
+     "guidance.beta_T: must be positive (got 0.0)"),
+    ("w2-negative", changed("guidance.w2", -4.0), "guidance.w2",
+     "guidance.w2: must be positive (got -4.0)"),
+    ("u-max-zero", changed("guidance.u_max", 0.0), "guidance.u_max",
+     "guidance.u_max: must be positive (got 0.0)"),
+    ("edge-k-negative", changed("guidance.edge_stabilization", -1.0),
+     "guidance.edge_stabilization", "guidance.edge_stabilization: must be >= 0 (got -1.0)"),
+    ("obstacle-radius-zero", changed("obstacles.2.radius", 0.0), "obstacles[2].radius",
+     "obstacles[2].radius: must be positive (got 0.0)"),
+    ("standoff-negative", changed("target.standoff_radius", -1.0), "target.standoff_radius",
+     "target.standoff_radius: must be positive (got -1.0)"),
+    ("duration-zero", changed("sim.duration", 0.0), "sim.duration",
+     "sim.duration: must be positive (got 0.0)"),
+    ("timestep-zero", changed("sim.timestep", 0.0), "sim.timestep",
+     "sim.timestep: must be positive (got 0.0)"),
+    ("timestep-negative", changed("sim.timestep", -0.001), "sim.timestep",
+     "sim.timestep: must be positive (got -0.001)"),
+    ("control-period-not-multiple", changed("guidance.control_rate", 300.0),
+     "guidance.control_rate", ("guidance.control_rate: control period 1/300.0 s must be a whole "
+     "multiple of sim.timestep = 0.001 s (got 300.0)")),
+    ("control-faster-than-physics", changed("guidance.control_rate", 2000.0),
+     "guidance.control_rate", "control period 1/2000.0 s must be a whole multiple"),
+    ("target-in-obstacle", changed("target.position", [7.5, 4.2]), "obstacles[1]",
+     "obstacles[1]: target.position [7.5, 4.2] lies inside this obstacle (got (7.5, 4.0))"),
+    ("negative-payload", changed("payload.mass", -1.0), "payload.mass",
+     "payload.mass: must be >= 0 (got -1.0)"),
+    ("bad-compensation", changed("flight.compensation", "full"), "flight.compensation",
+     "flight.compensation: must be one of none, feedforward (got 'full')"),
+    ("empty-name", changed("name", " "), "name", "name: must not be empty (got ' ')"),
+]
+
+
+@pytest.mark.parametrize("data, key, fragment", [c[1:] for c in BAD_CASES],
+                         ids=[c[0] for c in BAD_CASES])
+def test_bad_scenario_is_rejected_with_one_line_naming_the_key(
+        tmp_path: Path, data: dict[str, Any], key: str, fragment: str) -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(write(tmp_path, data))
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"{key}:"), message
+    assert fragment in message, message
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.toml"
+    with pytest.raises(ScenarioError, match=r"^scenario: file not found: '.*nope\.toml'$"):
+        load_scenario(path)
+
+
+def test_not_toml(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text("[formation\npositions = 1\n", encoding="utf-8")
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert str(info.value).startswith(f"scenario: '{path}' is not valid TOML (")
+    assert "\n" not in str(info.value)
+
+
+def test_not_utf8(tmp_path: Path) -> None:
+    path = tmp_path / "binary.toml"
+    path.write_bytes(b"name = \"\xff\xfe\"\n")
+    with pytest.raises(ScenarioError, match="is not a UTF-8 text file"):
+        load_scenario(path)
+
+
+H24 = math.sqrt(2.0**2 - 1.9**2)  # [m] half of |p_24| for side 2 and |p_13| = 3.8
+THIN_RHOMBUS = [[0.1, 4.0], [2.0, 4.0 - H24], [3.9, 4.0], [2.0, 4.0 + H24]]
+
+
+@pytest.mark.parametrize("positions", [
+    [[1.0, 5.0000005], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0000005]],  # spread 5e-7 <= 1e-6
+    [PAPER_POSITIONS[i] for i in (3, 2, 1, 0)],  # counter-clockwise ring
+    THIN_RHOMBUS,  # |p_13| = 3.8 < delta_max = 3.87
+])
+def test_accepted_formations(tmp_path: Path, positions: list[list[float]]) -> None:
+    s = load_scenario(write(tmp_path, changed("formation.positions", positions)))
+    ring = s.formation.positions
+    edges = [math.dist(a, b) for a, b in zip(ring, ring[1:] + ring[:1])]
+    assert s.edge_length == pytest.approx(np.mean(edges), rel=1e-15)  # the mean, a few ulps
+
+
+def test_integers_are_numbers(tmp_path: Path) -> None:
+    s = load_scenario(write(tmp_path, changed("guidance.eta", 5)))
+    assert s.guidance.eta == 5.0 and isinstance(s.guidance.eta, float)
+
+
+def test_no_obstacles_is_valid() -> None:
+    data = copy.deepcopy(BASE)
+    del data["obstacles"]
+    assert parse_scenario(data).obstacles == ()
+
+
+# ---------------------------------------------------------------- with_overrides
+
+
+def test_with_overrides_applies_and_keeps_the_original() -> None:
+    paper = load_scenario()
+    heavier = paper.with_overrides(**{"payload.mass": 2.0, "guidance.gamma": 20.0})
+    assert heavier.payload.mass == 2.0 and heavier.guidance.gamma == 20.0
+    assert paper.payload.mass == 1.0 and paper.guidance.gamma == 10.0
+    assert heavier.obstacles == paper.obstacles
+
+
+@pytest.mark.parametrize("changes, fragment", [
+    ({"guidance.delta_max": 4.5}, "guidance.delta_max: must be < 2 d = 4.0 m (got 4.5)"),
+    ({"payload.mass": -0.5}, "payload.mass: must be >= 0 (got -0.5)"),
+    ({"sim.duration": 0.0}, "sim.duration: must be positive (got 0.0)"),
+    ({"guidance.control_rate": 300.0}, "guidance.control_rate: control period 1/300.0 s"),
+    ({"guidance.delta_min": 3.0}, "formation.positions: start not in the safe set: |p_13|"),
+    ({"formation.positions": tuple(tuple(q) for q in BOWTIE)},
+     "formation.positions: must be a convex ring in ring order"),
+])
+def test_with_overrides_revalidates(changes: dict[str, Any], fragment: str) -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario().with_overrides(**changes)
+    assert fragment in str(info.value)
+
+
+@pytest.mark.parametrize("changes, fragment", [
+    ({"guidance.gamma": math.inf}, "guidance.gamma: must be finite"),
+    ({"sim.duration": math.nan}, "sim.duration: must be "),
+    ({"guidance.eta": "five"}, "guidance.eta: expected a number"),
+    ({"guidance.etta": 5.0}, "guidance.etta: unknown key"),
+    ({"physics.g": 9.81}, "physics.g: unknown key"),
+])
+def test_with_overrides_checks_like_the_file_parser(changes: dict[str, Any],
+                                                    fragment: str) -> None:
+    """An override must pass the same checks as the same key in a TOML file."""
+    with pytest.raises(ScenarioError) as info:
+        load_scenario().with_overrides(**changes)
+    assert fragment in str(info.value)
