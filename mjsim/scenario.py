@@ -245,8 +245,15 @@ class Scenario:
             table = raw.setdefault(section, {}) if key else raw
             if not isinstance(table, dict):
                 raise ScenarioError(f"{dotted}: cannot override inside {section!r}")
-            table[key or section] = value
+            table[key or section] = _as_toml_value(value)
         return parse_scenario(raw, source=self.source)
+
+
+def _as_toml_value(value: Any) -> Any:
+    """Tuples (as the dataclasses hold them) become lists, as TOML gives them."""
+    if isinstance(value, (tuple, list)):
+        return [_as_toml_value(v) for v in value]
+    return value
 
 
 # ---------------------------------------------------------------- writing

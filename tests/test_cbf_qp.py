@@ -217,14 +217,17 @@ def test_row_bounds_and_slack_columns(params: QpParams, safety_params: QpParams)
             expected_slack = np.zeros((qp.num_rows, 2))
             expected_slack[qp.row_clf_target, 0] = expected_slack[qp.row_clf_circle, 1] = -1.0
             np.testing.assert_array_equal(A[:, 8:], expected_slack)
-            # Obstacles: gamma h^3 with h from lambda*.
+            # Obstacles: gamma h^3 (+ kappa h, the physics-only linear term) with h from lambda*.
             h = lambda_points(p, centers).distances - radii
-            np.testing.assert_allclose(up[qp.row_obstacles], prm.gamma * h**3, rtol=1e-10)
+            kappa = prm.barrier_linear_gain
+            np.testing.assert_allclose(up[qp.row_obstacles], prm.gamma * h**3 + kappa * h,
+                                       rtol=1e-10)
             assert np.all(lo[qp.row_obstacles] == -np.inf)
             if prm.vehicle_radius > 0:
                 dist = np.linalg.norm(p[None] - centers[:, None], axis=2)  # (M, 4)
                 hv = (dist - radii[:, None] - prm.vehicle_radius).ravel()
-                np.testing.assert_allclose(up[qp.row_vehicles], prm.gamma * hv**3, rtol=1e-10)
+                np.testing.assert_allclose(up[qp.row_vehicles], prm.gamma * hv**3 + kappa * hv,
+                                           rtol=1e-10)
             # Box: identity on u, +-u_max.
             np.testing.assert_array_equal(A[qp.row_box], np.c_[np.eye(8), np.zeros((8, 2))])
             np.testing.assert_array_equal(lo[qp.row_box], -prm.u_max)

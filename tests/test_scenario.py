@@ -302,7 +302,7 @@ def test_with_overrides_revalidates(changes: dict[str, Any], fragment: str) -> N
     ({"sim.duration": math.nan}, "sim.duration: must be "),
     ({"guidance.eta": "five"}, "guidance.eta: expected a number"),
     ({"guidance.etta": 5.0}, "guidance.etta: unknown key"),
-    ({"physics.g": 9.81}, "physics.g: unknown key"),
+    ({"physics.g": 9.81}, "physics: unknown key"),
 ])
 def test_with_overrides_checks_like_the_file_parser(changes: dict[str, Any],
                                                     fragment: str) -> None:
