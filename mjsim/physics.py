@@ -10,6 +10,7 @@ output is held (zero-order hold). Nothing else touches the state.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import mujoco
@@ -24,6 +25,9 @@ from mjsim.guidance import qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS, project_edges
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
+
+FEEDFORWARD_WINDOW = 5
+"""Control periods over which the reference velocity is averaged (50 ms)."""
 
 _WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_INERTIA,
              mujoco.mjtWarning.mjWARN_CNSTRFULL, mujoco.mjtWarning.mjWARN_CONTACTFULL)
@@ -158,6 +162,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     qpos_index, qvel_index = plant.qpos_index, plant.qvel_index
     reference = plant.hardpoints()[:, :2].copy()
     u = np.zeros((4, 2))
+    history: deque[np.ndarray] = deque(maxlen=FEEDFORWARD_WINDOW + 1)
 
     start = time.perf_counter()
     n = samples
@@ -169,7 +174,16 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             reference = project_edges(reference + u * period + anchor * (measured - reference), d)
         result = qp.solve(reference if use_reference else measured.copy())
         u = result.u
-        v_cmd = u + tracking * (reference - measured) if use_reference else u
+        if use_reference:
+            # Feedforward: the reference's mean velocity over the last
+            # FEEDFORWARD_WINDOW periods (the QP output itself can chatter at
+            # the control rate, which a vehicle cannot and should not follow).
+            history.append(reference.copy())
+            window = len(history) - 1
+            feedforward = (history[-1] - history[0]) / (window * period) if window else u
+            v_cmd = feedforward + tracking * (reference - measured)
+        else:
+            v_cmd = u
 
         t[k] = data.time
         p_log[k], u_log[k], cmd_log[k], ref_log[k], hard_log[k] = (

@@ -130,19 +130,21 @@ class Safety:
             output (so p_dot = u holds exactly for it) and pulled toward the
             measured hardpoints at ``anchor_bandwidth``; the vehicles track
             it with position feedback ``tracking_gain``.
-        anchor_bandwidth: Rate at which the reference converges to the
-            measured hardpoints [1/s].
+        anchor_bandwidth: Rate at which the reference is pulled toward the
+            measured hardpoints [1/s]; 0 (default) starts it on them and then
+            lets it evolve as the kinematic model alone. On the paper
+            scenario 0.1 already puts the reference in a deadlock (README).
         tracking_gain: Position feedback toward the reference [1/s].
         barrier_linear_gain: kappa of an extra linear term in the obstacle
             barriers, bound gamma h^3 + kappa h [1/s]: gives the barrier a
             non-zero slope at h = 0, so disturbances are pushed back.
     """
 
-    obstacle_margin: float = 0.08
-    vehicle_radius: float = 0.10
-    guidance_input: str = "measured"
-    anchor_bandwidth: float = 0.5
-    tracking_gain: float = 3.0
+    obstacle_margin: float = 0.10
+    vehicle_radius: float = 0.08
+    guidance_input: str = "reference"
+    anchor_bandwidth: float = 0.0
+    tracking_gain: float = 4.0
     barrier_linear_gain: float = 2.0
 
 
@@ -167,14 +169,14 @@ class Flight:
     """
 
     compensation: str = "feedforward"
-    velocity_gain: float = 8.0
+    velocity_gain: float = 12.0
     altitude_kp: float = 25.0
     altitude_kd: float = 10.0
-    attitude_kp: float = 400.0
-    attitude_kd: float = 40.0
+    attitude_kp: float = 900.0
+    attitude_kd: float = 60.0
     yaw_kp: float = 25.0
     yaw_kd: float = 10.0
-    max_tilt: float = 0.5
+    max_tilt: float = 0.6
 
 
 @dataclass(frozen=True)
