@@ -89,9 +89,39 @@ def cmd_fly(args: argparse.Namespace) -> int:
     scenario = _scenario(args, {"sim.duration": args.duration, "payload.mass": args.payload_mass,
                                 "flight.compensation": args.compensation})
     out = writable_dir(Path(args.out))
+    render_options = _render_options(args) if args.video else None
     options = PhysicsOptions(with_safety=not args.paper_exact)
     metrics = fly_job(scenario, out, options)
+    if render_options is not None:
+        from mjsim.render import render_run
+
+        print(f"  wrote {render_run(out, render_options)}")
     return _exit_status(metrics, allow_unsafe=args.allow_unsafe)
+
+
+def _render_options(args: argparse.Namespace):
+    from mjsim.render import options_from_args
+
+    try:
+        return options_from_args(args)
+    except ValueError as err:
+        raise InputError(str(err)) from None
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from mjsim.render import RenderError, render_run
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "log.npz").is_file() or not (run_dir / "scenario.toml").is_file():
+        raise InputError(f"DIR: '{run_dir}' is not a run directory "
+                         "(needs log.npz and scenario.toml from mjsim fly)")
+    writable_dir(run_dir, "DIR")
+    options = _render_options(args)
+    try:
+        print(f"wrote {render_run(run_dir, options)}")
+    except RenderError as err:
+        raise InputError(f"DIR: {err}") from None
+    return EXIT_OK
 
 
 def cmd_model(args: argparse.Namespace) -> int:
@@ -164,7 +194,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no safety margins: eq. (19) exactly as printed")
     p.add_argument("--allow-unsafe", action="store_true",
                    help="exit 0 even after a collision or a negative clearance")
+    p.add_argument("--video", action="store_true", help="render DIR/video.mp4 after the run")
+    _add_render_arguments(p)
     p.set_defaults(func=cmd_fly)
+
+    p = sub.add_parser("render", help="render a saved run directory without simulating again")
+    p.add_argument("run_dir", metavar="DIR", help="directory written by mjsim fly")
+    _add_render_arguments(p)
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("sweep", help="payload-mass sweep (local pool or Dask cluster)")
+    _add_sweep_arguments(p)
 
     p = sub.add_parser("model", help="export the assembled MJCF scene")
     scenario_arg(p)
@@ -179,6 +219,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-physics", action="store_true", help="skip the physics benchmarks")
     p.set_defaults(func=cmd_bench)
     return parser
+
+
+def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    from mjsim.render import add_cli_arguments
+
+    add_cli_arguments(parser)
+
+
+def _add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
+    from mjsim.sweep import add_cli_arguments
+
+    add_cli_arguments(parser)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
