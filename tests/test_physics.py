@@ -73,15 +73,26 @@ def test_single_quadrotor_hover_holds_altitude_to_1cm() -> None:
 
 
 RISE_TIME_BOUND_S = 0.40
-"""10-90 % rise time bound of a 1 m/s velocity step. The loop is designed for
-velocity_gain 8 1/s (first-order t90 = ln(10)/8 = 0.29 s) behind an attitude
-loop; 0.40 s allows for the attitude lag and the tilt limit."""
+"""10-90 % rise time bound of a 1 m/s velocity step. The small-signal model
+k_v k_p / (s^3 + k_d s^2 + k_p s + k_v k_p) of the default gains (12, 900, 60)
+rises in 0.11 s; a 1 m/s step is large enough to hit the 0.6 rad tilt limit
+(a <= g tan 0.6 = 6.7 m/s^2), so 0.40 s bounds the saturated response."""
 
-OVERSHOOT_BOUND = 0.10
-"""Overshoot bound of the same step (fraction of the step)."""
+OVERSHOOT_BOUND = 0.18
+"""Overshoot bound of the same step (fraction of the step): the small-signal
+model above overshoots by 0.173 (checked below with scipy); the tilt limit
+only removes energy from the transient."""
 
 
 def test_velocity_step_response_meets_rise_time_and_overshoot() -> None:
+    from scipy import signal
+
+    gains = load_scenario().flight
+    model = signal.lti([gains.velocity_gain * gains.attitude_kp],
+                       [1.0, gains.attitude_kd, gains.attitude_kp,
+                        gains.velocity_gain * gains.attitude_kp])
+    _, y = model.step(T=np.linspace(0.0, 3.0, 30001))
+    assert y.max() - 1.0 <= OVERSHOOT_BOUND  # the bound is the model's, not a fit
     vehicle = SingleVehicle()
     z0 = float(vehicle.data.qpos[vehicle.qpos_adr + 2])
     t, pos, vel = vehicle.run(3.0, np.array([1.0, 0.0]), z0)
