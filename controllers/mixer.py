@@ -13,8 +13,9 @@ yaw moment coefficient [N m / N]. The wrench is [T, tau_x, tau_y, tau_z]
 [N, N m, N m, N m]; the allocation matrix B maps thrusts to wrench, w = B T.
 
 Saturation. A request whose exact allocation B^-1 w leaves [0, T_max] on
-some rotor is re-allocated with the priority roll/pitch > collective > yaw,
-in the manner of PX4's multicopter mixer without "airmode":
+some rotor is re-allocated in the manner of PX4's multicopter mixer without
+"airmode": yaw is given up first; between roll/pitch and collective, attitude
+wins at the top and thrust at the bottom:
 
 1. the collective share T / 4 is clipped to [0, T_max];
 2. the roll/pitch part is scaled by the largest s in [0, 1] that fits
@@ -123,7 +124,7 @@ class Mixer:
         self._columns = np.ascontiguousarray(self.allocation_inverse.T)
 
     @classmethod
-    def from_params(cls, params: QuadrotorParams) -> "Mixer":
+    def from_params(cls, params: QuadrotorParams) -> Mixer:
         """The mixer of a :class:`QuadrotorParams` vehicle."""
         return cls(params.rotor_positions, np.array(params.spin_directions),
                    params.yaw_moment_coefficient, params.rotor_max_thrust)
@@ -147,27 +148,40 @@ class Mixer:
         clipped = (exact < 0.0) | (exact > self.rotor_max_thrust)
         if not np.count_nonzero(clipped):
             return MixerOutput(exact, clipped)
-        return MixerOutput(self._saturate(exact, clipped, wrench), clipped)
+        return MixerOutput(self.saturate(exact, clipped, wrench), clipped)
 
-    def _saturate(self, exact: np.ndarray, clipped: np.ndarray,
-                  wrench: np.ndarray) -> np.ndarray:
+    def saturate(self, exact: np.ndarray, clipped: np.ndarray,
+                 wrench: np.ndarray) -> np.ndarray:
+        """The priority re-allocation of :meth:`thrusts` for given exact thrusts.
+
+        For callers that computed B^-1 w themselves (the flight controller's
+        fast kernel folds B^-1 into its own tables).
+
+        Args:
+            exact: B^-1 w, shape (N, 4) [N].
+            clipped: Rotors of ``exact`` outside [0, rotor_max_thrust], (N, 4).
+            wrench: The requested w, shape (N, 4) [N, N m, N m, N m].
+
+        Returns:
+            New (N, 4) thrusts [N]: ``exact`` on rows without a clipped rotor,
+            the saturated allocation (module docstring) on the others.
+        """
         t_max = self.rotor_max_thrust
         col = self._columns
         # B^-1 e_T = 1/4 (balanced layout); the other columns sum to zero.
-        share = np.clip(0.25 * wrench[:, 0:1], 0.0, t_max)
+        share = np.minimum(np.maximum(0.25 * wrench[:, 0:1], 0.0), t_max)
         roll_pitch = wrench[:, 1:2] * col[1] + wrench[:, 2:3] * col[2]
         yaw = wrench[:, 3:4] * col[3]
         up = roll_pitch.max(axis=1, keepdims=True)
         down = -roll_pitch.min(axis=1, keepdims=True)
         # share + s rp must fit in [0, T_max] with share only lowered:
         # s down <= share and s (up + down) <= T_max.
-        scale = np.minimum(1.0, np.minimum(share / np.maximum(down, _TINY_THRUST),
-                                           t_max / np.maximum(up + down, _TINY_THRUST)))
+        scale = np.minimum(np.minimum(share / np.maximum(down, _TINY_THRUST),
+                                      t_max / np.maximum(up + down, _TINY_THRUST)), 1.0)
         share = np.minimum(share, t_max - scale * up)
         base = share + scale * roll_pitch
-        with np.errstate(divide="ignore", invalid="ignore"):
-            room = np.where(yaw > 0.0, (t_max - base) / yaw,
-                            np.where(yaw < 0.0, -base / yaw, np.inf))
-        fraction = np.clip(room.min(axis=1, keepdims=True), 0.0, 1.0)
-        saturated = np.clip(base + fraction * yaw, 0.0, t_max)
+        # Yaw fraction each rotor allows: headroom in the direction yaw pushes it.
+        room = np.where(yaw > 0.0, t_max - base, base) / np.maximum(np.abs(yaw), _TINY_THRUST)
+        fraction = np.minimum(np.maximum(room.min(axis=1, keepdims=True), 0.0), 1.0)
+        saturated = np.minimum(np.maximum(base + fraction * yaw, 0.0), t_max)
         return np.where(clipped.any(axis=1, keepdims=True), saturated, exact)

@@ -70,11 +70,18 @@ class Plant:
         self.model, self.ids = compile_scene(scenario, payload_mass, self.params)
         self.data = mujoco.MjData(self.model)
         ids: SceneIds = self.ids
-        self.qpos_index = ids.qpos_adr[:, None] + np.arange(3)  # (4, 3) positions
-        self.qvel_index = ids.qvel_adr[:, None] + np.arange(6)  # (4, 6) lin + ang
         self.actuator_index = ids.actuators.ravel()
         self.payload_mass = effective_payload_mass(payload_mass)
         mujoco.mj_forward(self.model, self.data)
+
+    def rotor_ctrl_view(self) -> np.ndarray:
+        """data.ctrl as (4 vehicles, 4 rotors): a view when the actuators are
+        contiguous in rotor order (they are, as assembled), else a copy that
+        would silently drop writes, so that case is refused."""
+        first = int(self.actuator_index[0])
+        if not np.array_equal(self.actuator_index, np.arange(first, first + 16)):
+            raise RuntimeError("rotor actuators are not contiguous in data.ctrl")
+        return self.data.ctrl[first:first + 16].reshape(4, 4)
 
     def hardpoints(self) -> np.ndarray:
         """(4, 3) [m]."""
@@ -132,7 +139,6 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     d = scenario.edge_length
     g = scenario.guidance
     z_ref = np.full(4, scenario.formation.altitude + plant.params.hardpoint_offset)
-    yaw_ref = np.zeros(4)
     anchor = safety.anchor_bandwidth * period
     tracking = safety.tracking_gain
 
@@ -157,9 +163,12 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                                                           ids.boom_geoms]))
     events: list[str] = []
     unstable = False
-    qpos, qvel, xmat, ctrl = data.qpos, data.qvel, data.xmat, data.ctrl
-    bodies, act = ids.vehicle_bodies, plant.actuator_index
-    qpos_index, qvel_index = plant.qpos_index, plant.qvel_index
+    qpos, qvel = data.qpos, data.qvel
+    kernel = controller.fast_kernel(yaw_ref=0.0)
+    # Transposed gathers: one fancy index each, rows = state components.
+    qpos_rows = (ids.qpos_adr[:, None] + np.arange(7)).T.copy()  # pos xyz + quat wxyz
+    qvel_rows = (ids.qvel_adr[:, None] + np.arange(6)).T.copy()  # lin. world + ang. body
+    rotor_ctrl = plant.rotor_ctrl_view()
     reference = plant.hardpoints()[:, :2].copy()
     u = np.zeros((4, 2))
     history: deque[np.ndarray] = deque(maxlen=FEEDFORWARD_WINDOW + 1)
@@ -204,13 +213,11 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                 events.append(f"t={data.time:.3f} s: QP {result.status}; fallback u = 0")
         if k == samples - 1:
             break
+        kernel.set_reference(v_cmd, z_ref)
         for _ in range(substeps):
-            velocity = qvel[qvel_index]
-            out = controller.compute(qpos[qpos_index], velocity[:, :3],
-                                     xmat[bodies].reshape(4, 3, 3), velocity[:, 3:],
-                                     v_cmd, z_ref, yaw_ref)
-            ctrl[act] = out.thrusts.ravel()
-            saturated += int(np.count_nonzero(out.clipped))
+            thrusts, clipped = kernel.thrusts_from_state(qpos[qpos_rows].T, qvel[qvel_rows].T)
+            rotor_ctrl[:] = thrusts
+            saturated += clipped
             mujoco.mj_step(model, data)
             if data.ncon:
                 contact_events += _new_contacts(data, obstacle_geoms, moving_geoms, touching)

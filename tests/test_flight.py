@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -23,10 +24,15 @@ from controllers.mixer import Mixer
 from controllers.vehicle import GRAVITY, QuadrotorParams
 
 PARAMS = QuadrotorParams()
+# Reference gains of these tests: velocity loop 8 1/s, attitude at 30 rad/s, zeta = 1.
 GAINS = FlightGains(compensation="feedforward", velocity_gain=8.0, altitude_kp=25.0,
                     altitude_kd=10.0, attitude_kp=900.0, attitude_kd=60.0, yaw_kp=25.0,
-                    yaw_kd=10.0, max_tilt=0.5)
-GAINS_NONE = FlightGains(**{**GAINS.__dict__, "compensation": "none"})
+                    yaw_kd=10.0, max_tilt=0.5, acceleration_feedforward=1.0)
+GAINS_NONE = replace(GAINS, compensation="none")
+# A faster velocity loop (12 1/s, tilt 0.6 rad) needs the attitude loop at
+# 40 rad/s (about 3.3 k_v) to keep the step overshoot near 5 %.
+GAINS_FAST = replace(GAINS, velocity_gain=12.0, attitude_kp=1600.0, attitude_kd=80.0,
+                     max_tilt=0.6)
 PAYLOAD_SHARE = 0.25  # [kg], a 1 kg ring over four vehicles
 EPS = np.finfo(float).eps
 DT = 1e-3  # [s], the physics step of the MuJoCo runs; the controller runs every step
@@ -67,10 +73,14 @@ def controller(gains: FlightGains = GAINS, n: int = 1, share: float = PAYLOAD_SH
     return FlightController(PARAMS, gains, payload_share=share, n_vehicles=n)
 
 
-def hover_call(ctrl: FlightController, rotation: np.ndarray = np.eye(3),
-               omega: np.ndarray = np.zeros(3), velocity: np.ndarray = np.zeros(3),
-               v_ref: np.ndarray = np.zeros(2), yaw_ref: float = 0.0, z: float = 1.5):
-    return ctrl.compute(np.array([[0.3, -0.2, z]]), velocity[None], rotation[None],
+def hover_call(ctrl: FlightController, rotation: np.ndarray | None = None,
+               omega: np.ndarray | None = None, v_ref: np.ndarray | None = None,
+               yaw_ref: float = 0.0, z: float = 1.5):
+    """One N = 1 call at rest at z (z_ref = 1.5 m), level unless ``rotation``."""
+    rotation = np.eye(3) if rotation is None else rotation
+    omega = np.zeros(3) if omega is None else omega
+    v_ref = np.zeros(2) if v_ref is None else v_ref
+    return ctrl.compute(np.array([[0.3, -0.2, z]]), np.zeros((1, 3)), rotation[None],
                         omega[None], v_ref[None], np.array([1.5]), np.array([yaw_ref]))
 
 
@@ -256,6 +266,18 @@ def test_velocity_error_tilts_forward():
     assert out.thrusts[0, rear].min() > out.thrusts[0, ~rear].max()
 
 
+def test_acceleration_feedforward_weight():
+    a_ref = np.array([[0.4, -0.3]])
+    m_ff = PARAMS.mass + PAYLOAD_SHARE
+    for weight in (0.0, 1.0, 0.5):
+        ctrl = controller(replace(GAINS, acceleration_feedforward=weight))
+        out = ctrl.compute(np.array([[0.0, 0.0, 1.5]]), np.zeros((1, 3)), np.eye(3)[None],
+                           np.zeros((1, 3)), np.zeros((1, 2)), np.array([1.5]), np.zeros(1),
+                           a_ref)
+        expected = m_ff * np.r_[weight * a_ref[0], GRAVITY]
+        np.testing.assert_allclose(out.thrust_vector[0], expected, rtol=1e-14, atol=1e-15)
+
+
 def test_tilt_limit_keeps_vertical_thrust():
     ctrl = controller()
     out = hover_call(ctrl, v_ref=np.array([3.0, -4.0]))
@@ -310,71 +332,204 @@ def test_rotation_from_quaternion_matches_rodrigues():
 
 def test_gains_are_validated():
     with pytest.raises(ValueError, match="compensation"):
-        FlightGains(**{**GAINS.__dict__, "compensation": "integral"})
+        replace(GAINS, compensation="integral")
     with pytest.raises(ValueError, match="max_tilt"):
-        FlightGains(**{**GAINS.__dict__, "max_tilt": 2.0})
+        replace(GAINS, max_tilt=2.0)
+
+
+# ---------------------------------------------------------------- fast kernel
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of rows [w, x, y, z]."""
+    aw, av = a[:, :1], a[:, 1:]
+    bw, bv = b[:, :1], b[:, 1:]
+    return np.hstack([aw * bw - (av * bv).sum(axis=1, keepdims=True),
+                      aw * bv + bw * av + np.cross(av, bv)])
+
+
+REGIMES = {  # scales: tilt [rad], rate [rad/s], velocity and v_ref [m/s], a_ref [m/s^2],
+    # z_ref [m], yaw_ref [rad]
+    "near": (0.03, 0.2, 0.05, 0.1, 0.02, 0.02),     # the mixer rarely saturates
+    "tilted": (GAINS.max_tilt, 1.0, 0.5, 1.0, 0.2, 0.2),
+    "large": (2.5, 15.0, 3.0, 3.0, 2.0, 3.0),       # saturates most calls
+}
+
+
+def random_case(rng: np.random.Generator, n: int, regime: str) -> dict[str, np.ndarray]:
+    """States (any heading) and references of n vehicles, scaled by REGIMES[regime]."""
+    tilt_max, rate, speed, accel, dz, dyaw = REGIMES[regime]
+    tilt = rng.uniform(0.0, tilt_max, n)
+    axis = rng.normal(size=(n, 2))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    heading = rng.uniform(-np.pi, np.pi, n)
+    q_tilt = np.column_stack([np.cos(tilt / 2), np.sin(tilt / 2)[:, None] * axis, np.zeros(n)])
+    q_yaw = np.column_stack([np.cos(heading / 2), np.zeros((n, 2)), np.sin(heading / 2)])
+    position = rng.normal(size=(n, 3))
+    return {
+        "position": position,
+        "velocity": rng.normal(scale=speed, size=(n, 3)),
+        "quaternion": quat_multiply(q_yaw, q_tilt),
+        "omega": rng.normal(scale=rate, size=(n, 3)),
+        "v_ref": rng.uniform(-speed, speed, size=(n, 2)),
+        "z_ref": position[:, 2] + rng.normal(scale=dz, size=n),
+        "yaw_ref": heading + rng.normal(scale=dyaw, size=n),
+        "a_ref": rng.normal(scale=accel, size=(n, 2)),
+    }
+
+
+@pytest.mark.parametrize("gains", [GAINS, GAINS_NONE])
+@pytest.mark.parametrize("regime", list(REGIMES))
+def test_fast_kernel_matches_compute(gains, regime):
+    """Same law: same thrusts, clip flags and count as compute() on random
+    states, with and without mixer saturation.
+
+    Tolerance: the two evaluate the law in different orders (hypot against
+    the root of a dot product, the homogeneous tilt limit, B^-1 folded into
+    the kernel's table). A thrust is a sum of at most ~60 terms, each below
+    ~max|B^-1 w| of the call; rounding differences are then below
+    60 * 2 eps * max|B^-1 w| ~ 3e-14 * max|B^-1 w|. The bound 1e-12 * max(T_max,
+    max|B^-1 w|) leaves a factor 30 over that (measured over 6000 calls:
+    1.5e-15 of it, 3e-14 N).
+    The saturated re-allocation is a Lipschitz function of B^-1 w away from
+    its measure-zero branch switches, so the same bound holds there.
+    """
+    rng = np.random.default_rng(20 + list(REGIMES).index(regime))
+    n = 4
+    ctrl = controller(gains, n=n)
+    t_max = PARAMS.rotor_max_thrust
+    saturated = 0
+    for _ in range(150):
+        c = random_case(rng, n, regime)
+        ref = ctrl.compute(c["position"], c["velocity"],
+                           np.array([_quat_to_matrix(q) for q in c["quaternion"]]),
+                           c["omega"], c["v_ref"], c["z_ref"], c["yaw_ref"], c["a_ref"])
+        kernel = ctrl.fast_kernel(c["yaw_ref"])
+        kernel.set_reference(c["v_ref"], c["z_ref"], c["a_ref"])
+        thrusts, count = kernel.thrusts_from_state(
+            np.hstack([c["position"], c["quaternion"]]), np.hstack([c["velocity"], c["omega"]]))
+        exact = np.abs(ctrl.mixer.allocation_inverse @ ref.wrench.T).max()
+        np.testing.assert_allclose(thrusts, ref.thrusts, rtol=0,
+                                   atol=1e-12 * max(t_max, exact))
+        assert count == int(ref.clipped.sum())
+        np.testing.assert_array_equal(kernel.clipped(), ref.clipped)
+        assert thrusts.min() >= 0.0 and thrusts.max() <= t_max
+        saturated += bool(count)
+    # Both branches are exercised.
+    if regime == "near":
+        assert saturated < 30
+    if regime == "large":
+        assert saturated > 120
+
+
+def test_fast_kernel_hover_and_reference_updates():
+    ctrl = controller(n=2)
+    kernel = ctrl.fast_kernel(np.array([0.0, 2.5]))
+    with pytest.raises(RuntimeError, match="set_reference"):
+        kernel.thrusts_from_state(np.zeros((2, 7)), np.zeros((2, 6)))
+    level = np.array([[0.3, -0.2, 1.5, 1.0, 0.0, 0.0, 0.0],
+                      [1.0, 2.0, 1.5, np.cos(1.25), 0.0, 0.0, np.sin(1.25)]])  # yawed 2.5 rad
+    kernel.set_reference(np.zeros((2, 2)), np.full(2, 1.5))
+    thrusts, count = kernel.thrusts_from_state(level, np.zeros((2, 6)))
+    hover = (PARAMS.mass + PAYLOAD_SHARE) * GRAVITY / 4
+    # As test_hover_thrusts_exact: 1e-12 relative.
+    np.testing.assert_allclose(thrusts, hover, rtol=1e-12, atol=0)
+    assert count == 0
+    # A new reference replaces the old one (it is not accumulated) ...
+    kernel.set_reference(np.array([[0.05, 0.0], [0.0, 0.0]]), np.full(2, 1.5))
+    kernel.set_reference(np.zeros((2, 2)), np.full(2, 1.5))
+    np.testing.assert_allclose(kernel.thrusts_from_state(level, np.zeros((2, 6)))[0], hover,
+                               rtol=1e-12, atol=0)
+    # ... and the returned array is the kernel's buffer, rewritten by every call.
+    assert np.shares_memory(kernel.thrusts_from_state(level, np.zeros((2, 6)))[0], thrusts)
+    with pytest.raises(ValueError, match="yaw_ref"):
+        ctrl.fast_kernel(np.array([0.0, np.nan]))
 
 
 # ---------------------------------------------------------------- closed loop
 
 
-def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    pw, pv = p[0], p[1:]
-    qw, qv = q[0], q[1:]
-    return np.r_[pw * qw - pv @ qv, pw * qv + qw * pv + np.cross(pv, qv)]
-
-
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """R = (w^2 - v.v) I + 2 v v^T + 2 w skew(v), a different formula from the one tested."""
     w, v = q[0], q[1:]
-    return (w * w - v @ v) * np.eye(3) + 2 * np.outer(v, v) + 2 * w * np.cross(np.eye(3), v)
+    skew = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return (w * w - v @ v) * np.eye(3) + 2 * np.outer(v, v) + 2 * w * skew
 
 
 class RigidQuadrotor:
     """One rigid body: m dv/dt = R F_b - m g e_z, J dw/dt = tau - w x J w,
-    dq/dt = 1/2 q (0, w); RK4 with rotor thrusts held over each step."""
+    dq/dt = 1/2 q (0, w); RK4 with rotor thrusts held over each step.
+    Written in scalar Python for speed and independence from numpy kernels."""
 
     def __init__(self, params: QuadrotorParams, mass: float, z: float = 1.5) -> None:
         self.params = params
         self.mass = mass
-        self.J = np.array(params.inertia)
+        self.J = tuple(float(j) for j in params.inertia)
+        # Wrench of 1 N on each rotor, column k from rotor k alone (rotor_wrench is linear).
+        self.unit_wrench = np.column_stack([rotor_wrench(params, np.eye(4)[k]) for k in range(4)])
         self.state = np.zeros(13)
         self.state[2] = z
         self.state[6] = 1.0
 
-    def _derivative(self, s: np.ndarray, wrench: np.ndarray) -> np.ndarray:
-        v, q, w = s[3:6], s[6:10], s[10:]
-        accel = _quat_to_matrix(q)[:, 2] * wrench[0] / self.mass - np.array([0, 0, GRAVITY])
-        wdot = (wrench[1:] - np.cross(w, self.J * w)) / self.J
-        return np.r_[v, accel, 0.5 * _quat_mul(q, np.r_[0.0, w]), wdot]
+    def _derivative(self, s: list[float], wrench: list[float]) -> list[float]:
+        _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = s
+        thrust, tx, ty, tz = wrench
+        jx, jy, jz = self.J
+        # Body z in the world, R e_z, from the formula of _quat_to_matrix.
+        a = thrust / self.mass
+        bx = 2 * qz * qx + 2 * qw * qy
+        by = 2 * qz * qy - 2 * qw * qx
+        bz = qw * qw - qx * qx - qy * qy + qz * qz
+        return [
+            vx, vy, vz,
+            a * bx, a * by, a * bz - GRAVITY,
+            0.5 * (-qx * wx - qy * wy - qz * wz),
+            0.5 * (qw * wx + qy * wz - qz * wy),
+            0.5 * (qw * wy + qz * wx - qx * wz),
+            0.5 * (qw * wz + qx * wy - qy * wx),
+            (tx - (wy * jz * wz - wz * jy * wy)) / jx,
+            (ty - (wz * jx * wx - wx * jz * wz)) / jy,
+            (tz - (wx * jy * wy - wy * jx * wx)) / jz,
+        ]
 
     def step(self, thrusts: np.ndarray, dt: float) -> None:
-        wrench = rotor_wrench(self.params, thrusts)
-        s = self.state
+        wrench = (self.unit_wrench @ thrusts).tolist()
+        s = self.state.tolist()
         k1 = self._derivative(s, wrench)
-        k2 = self._derivative(s + dt / 2 * k1, wrench)
-        k3 = self._derivative(s + dt / 2 * k2, wrench)
-        k4 = self._derivative(s + dt * k3, wrench)
-        s = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        s[6:10] /= np.linalg.norm(s[6:10])
-        self.state = s
+        k2 = self._derivative([x + dt / 2 * k for x, k in zip(s, k1)], wrench)
+        k3 = self._derivative([x + dt / 2 * k for x, k in zip(s, k2)], wrench)
+        k4 = self._derivative([x + dt * k for x, k in zip(s, k3)], wrench)
+        new = np.array([x + dt / 6 * (a + 2 * b + 2 * c + d)
+                        for x, a, b, c, d in zip(s, k1, k2, k3, k4)])
+        new[6:10] /= np.linalg.norm(new[6:10])
+        self.state = new
 
 
 def fly(ctrl: FlightController, body: RigidQuadrotor, v_ref, duration: float,
-        z_ref: float = 1.5, a_ref=None) -> np.ndarray:
+        z_ref: float = 1.5, a_ref=None, fast: bool = False) -> np.ndarray:
     """Closed loop at the physics rate DT; returns the state log (steps + 1, 13).
-    ``v_ref`` and ``a_ref`` are (2,) arrays or functions of time."""
-    steps = int(round(duration / DT))
+    ``v_ref`` and ``a_ref`` are (2,) arrays or functions of time. ``fast``
+    flies :class:`FastFlightKernel` (heading 0) instead of ``compute``, fed
+    the freejoint rows [p, q] and [v, w] as the physics runner gathers them."""
+    steps = round(duration / DT)
     log = np.empty((steps + 1, 13))
     log[0] = body.state
+    kernel = ctrl.fast_kernel(0.0) if fast else None
     for i in range(steps):
         s = body.state
         vr = v_ref(i * DT) if callable(v_ref) else v_ref
         ar = a_ref(i * DT) if callable(a_ref) else a_ref
-        out = ctrl.compute(s[None, :3], s[None, 3:6], _quat_to_matrix(s[6:10])[None],
-                           s[None, 10:], np.asarray(vr)[None], np.array([z_ref]), np.zeros(1),
-                           None if ar is None else np.asarray(ar)[None])
-        body.step(out.thrusts[0], DT)
+        ar = None if ar is None else np.asarray(ar)[None]
+        if kernel is not None:
+            kernel.set_reference(np.asarray(vr)[None], np.array([z_ref]), ar)
+            qpos_rows = np.r_[s[:3], s[6:10]][None]  # state is [p, v, q, w]
+            qvel_rows = np.r_[s[3:6], s[10:]][None]
+            thrusts = kernel.thrusts_from_state(qpos_rows, qvel_rows)[0][0]
+        else:
+            thrusts = ctrl.compute(s[None, :3], s[None, 3:6], _quat_to_matrix(s[6:10])[None],
+                                   s[None, 10:], np.asarray(vr)[None], np.array([z_ref]),
+                                   np.zeros(1), ar).thrusts[0]
+        body.step(thrusts, DT)
         log[i + 1] = body.state
     return log
 
@@ -408,11 +563,12 @@ def test_hover_recovers_from_offset_and_tilt():
                         np.sin(tilt / 2) / np.sqrt(2), 0.0]
     body.state[10:] = [1.0, -1.0, 0.5]
     log = fly(controller(), body, np.zeros(2), 3.0)
-    # Altitude loop: double pole at -5 1/s; after 3 s a 0.2 m error is
-    # 0.2 (1 + 15) e^-15 ~ 1e-6 m, plus the coupling from the tilt transient.
-    assert abs(log[-1, 2] - 1.5) < 1e-3
-    assert np.abs(log[-1, 3:6]).max() < 1e-3
-    assert _quat_to_matrix(log[-1, 6:10])[2, 2] > np.cos(1e-3)
+    # Altitude loop: double pole at -5 1/s; after 3 s a 0.2 m error has
+    # decayed to 0.2 (1 + 5 t) e^(-5 t) = 1.0e-6 m (measured 1.06e-6 m).
+    # 10x that covers the coupling from the tilt transient.
+    assert abs(log[-1, 2] - 1.5) < 1e-5
+    assert np.abs(log[-1, 3:6]).max() < 1e-4
+    assert _quat_to_matrix(log[-1, 6:10])[2, 2] > np.cos(1e-5)
 
 
 @pytest.mark.parametrize("gains, expected_sag", [
@@ -422,10 +578,10 @@ def test_hover_recovers_from_offset_and_tilt():
 def test_payload_compensation_static_sag(gains, expected_sag):
     """The plant carries the payload share; "none" sags by m_s g / (m k_pz)."""
     body = RigidQuadrotor(PARAMS, PARAMS.mass + PAYLOAD_SHARE)
-    log = fly(controller(gains), body, np.zeros(2), 4.0)
+    log = fly(controller(gains), body, np.zeros(2), 2.5)
     sag = 1.5 - log[-1, 2]
-    # After 4 s the altitude transient (slowest pole of s^2 + (m/(m+m_s)) (k_d s + k_p)
-    # for "none", about -3.1 1/s) has decayed below 1e-4 of the sag.
+    # For "none" the altitude loop is s^2 + m/(m + m_s) (k_d s + k_p), poles
+    # -4.1 +- 1.9j 1/s: after 2.5 s the transient is ~e^-10 ~ 4e-5 of the sag.
     assert sag == pytest.approx(expected_sag, rel=1e-3, abs=1e-9)
 
 
@@ -436,46 +592,90 @@ def test_small_velocity_step_matches_linear_model():
     t = np.arange(len(log)) * DT
     v = log[:, 3] / dv
     v_lin = linear_velocity_step(t)
-    # Differences: the 1 ms zero-order hold (a delay of DT/2 in a loop with
-    # ~10 rad/s crossover shifts the response by ~1e-2 of its peak slope
-    # times DT) and O(theta^2) ~ 3e-4 nonlinearity; 1e-2 of the step covers both.
+    # Differences: the 1 ms zero-order hold (a delay of DT/2 = 0.5 ms against
+    # a peak slope of ~8 1/s: ~4e-3 of the step) and the O(theta^2) ~ 3e-4
+    # nonlinearity. Measured 3.3e-3; 1e-2 covers both.
     assert np.abs(v - v_lin).max() < 1e-2
+    # The linear model's own rise time and overshoot (0.221 s, 6.0 %).
+    t90 = t[np.argmax(v >= 0.9)]
+    assert t90 == pytest.approx(t[np.argmax(v_lin >= 0.9)], abs=5 * DT)
 
 
-def test_velocity_step_rise_time_and_overshoot():
+# gains, bounds: 90 % rise time [s], overshoot [-], altitude excursion [m], cross-track [m/s]
+STEP_CASES = {
+    "kv8-att30": (GAINS, (0.30, 0.06, 5e-3, 1e-2)),
+    "kv12-att40": (GAINS_FAST, (0.24, 0.07, 6e-3, 1.5e-2)),
+}
+
+
+@pytest.mark.parametrize("fast", [False, True], ids=["compute", "kernel"])
+@pytest.mark.parametrize("case", list(STEP_CASES))
+def test_velocity_step_rise_time_and_overshoot(case, fast):
     """1 m/s step from hover, along x and along the diagonal.
 
-    Measured with the GAINS above: 90 % after 0.274 s (x) / 0.279 s
-    (diagonal), overshoot 4.5 %, altitude dip 3.6 mm. The initial
+    Measured with GAINS (compute and kernel alike): 90 % after 0.270 s (x) /
+    0.273 s (diagonal), overshoot 4.5 %, within 2 % after 0.53 s, altitude
+    excursion 3.5 mm, cross-track 7.1e-3 m/s on the diagonal (the transient
+    yaw of the geometric error, yaw loop at 5 rad/s). The initial
     acceleration is capped by max_tilt at g tan(0.5) = 5.4 m/s^2 while the
     loop asks for k_v = 8 m/s^2, so the rise is slower than the linear
-    model's 0.22 s.
+    model's 0.221 s. Bounds: 0.30 s, 6 %, 5 mm, 1e-2 m/s.
+
+    With GAINS_FAST: 0.214 s / 0.220 s, 5.3 %, 2 % after 0.41 s, 4.2 mm,
+    1.0e-2 m/s (with attitude at 30 rad/s, 900/60, the same loop overshoots
+    11.0 %). Bounds: 0.24 s, 7 %, 6 mm, 1.5e-2 m/s.
     """
+    gains, (rise_bound, overshoot_bound, dz_bound, across_bound) = STEP_CASES[case]
     for direction in (np.array([1.0, 0.0]), np.array([1.0, 1.0]) / np.sqrt(2)):
         body = RigidQuadrotor(PARAMS, PARAMS.mass + PAYLOAD_SHARE)
-        log = fly(controller(), body, direction, 2.0)
+        log = fly(controller(gains), body, direction, 2.0, fast=fast)
         t = np.arange(len(log)) * DT
         along = log[:, 3:5] @ direction
         across = log[:, 3:5] @ np.array([-direction[1], direction[0]])
         rise = t[np.argmax(along >= 0.9)]
-        assert rise < 0.30
-        assert along.max() - 1.0 < 0.06
+        assert rise < rise_bound
+        assert along.max() - 1.0 < overshoot_bound
         assert abs(along[-1] - 1.0) < 1e-3
-        assert np.abs(across).max() < 1e-2  # yaw/roll coupling of the diagonal tilt: 7e-3
-        assert np.abs(log[:, 2] - 1.5).max() < 5e-3
+        assert np.abs(across).max() < across_bound
+        assert np.abs(log[:, 2] - 1.5).max() < dz_bound
 
 
 def test_ramp_lag_and_acceleration_feedforward():
     """A type-1 loop follows a ramp of slope a with velocity error a / k_v;
     feeding a_ref = a forward removes it."""
     slope = 0.5  # [m/s^2]
-    ramp = lambda t: np.array([slope * t, 0.0])  # noqa: E731
+
+    def ramp(t: float) -> np.ndarray:
+        return np.array([slope * t, 0.0])
+
     lagged = fly(controller(), RigidQuadrotor(PARAMS, PARAMS.mass + PAYLOAD_SHARE), ramp, 2.0)
     fed = fly(controller(), RigidQuadrotor(PARAMS, PARAMS.mass + PAYLOAD_SHARE), ramp, 2.0,
               a_ref=np.array([slope, 0.0]))
     t_end = 2.0
     lag = slope * t_end - lagged[-1, 3]
-    # Slowest closed-loop pole is about -9.5 1/s, so the transient is < 1e-8 at
-    # 2 s; the 1 ms hold adds a lag of order slope * DT.
-    assert lag == pytest.approx(slope / GAINS.velocity_gain, abs=2 * slope * DT)
-    assert abs(slope * t_end - fed[-1, 3]) < 2 * slope * DT
+    # The slowest closed-loop poles are -8.5 +- 9.7j 1/s, so after 2 s the
+    # transient is e^-17 ~ 4e-8 of its initial 0.06 m/s; the hold samples
+    # reference and state at the same instants and adds no steady lag.
+    # Measured: 0.0625000 (error 4e-9) and 6e-12 m/s.
+    assert lag == pytest.approx(slope / GAINS.velocity_gain, abs=1e-6)
+    assert abs(slope * t_end - fed[-1, 3]) < 1e-6
+
+
+def test_fast_kernel_flies_like_compute():
+    """From a 0.8 rad tilt spinning at 3 rad/s, a 1 m/s diagonal step: the
+    mixer saturates (93 of the 1000 steps) and the tilt limit is active. The
+    kernel's closed loop follows compute's to rounding: the per-step thrust
+    differences (<= 3e-14 N, test above) enter a contracting loop, measured
+    8e-15 at most in any state component (an angular rate); the bound
+    1e-11 sits well above that and far below what a law difference gives
+    (a relative change of 1e-6 in attitude_kp or velocity_gain moves it by
+    8e-6 or 4e-6)."""
+    direction = np.array([1.0, 1.0]) / np.sqrt(2)
+    logs = []
+    for fast in (False, True):
+        body = RigidQuadrotor(PARAMS, PARAMS.mass + PAYLOAD_SHARE)
+        tilt = 0.8
+        body.state[6:10] = [np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0]
+        body.state[10:] = [3.0, -2.0, 1.0]
+        logs.append(fly(controller(), body, direction, 1.0, fast=fast))
+    np.testing.assert_allclose(logs[1], logs[0], rtol=0, atol=1e-11)
