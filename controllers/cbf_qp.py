@@ -47,7 +47,7 @@ OSQP_SETTINGS = dict(
     eps_abs=1e-7,
     eps_rel=1e-7,
     polishing=False,
-    max_iter=4000,
+    max_iter=200,
     warm_starting=True,
     verbose=False,
 )
@@ -170,6 +170,18 @@ class ConstraintRows:
     names: list[str] = field(default_factory=list)
 
 
+def _solve_gram(gram: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """nu with gram nu = b: LU when gram is well conditioned, else least squares
+    (a rank-deficient, degenerate active set)."""
+    try:
+        nu = np.linalg.solve(gram, b)
+        if np.all(np.isfinite(nu)) and np.allclose(gram @ nu, b, rtol=1e-9, atol=1e-10):
+            return nu
+    except np.linalg.LinAlgError:
+        pass
+    return np.linalg.lstsq(gram, b, rcond=None)[0]
+
+
 class CbfQp:
     """Eq. (19) with a persistent OSQP instance.
 
@@ -243,6 +255,8 @@ class CbfQp:
         self._has_lower[self.row_box] = True
         self._is_equality = np.zeros(self.num_rows, dtype=bool)
         self._is_equality[self.row_edges] = True
+        self._capped_rows = np.r_[self.row_shape, np.arange(self.row_obstacles.start,
+                                                              self.row_vehicles.stop)]
 
         p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
         self._p_diag = p_diag
@@ -356,6 +370,14 @@ class CbfQp:
                     upper[row + 4 * m + k] = gamma * h ** 3 + kappa * h
 
         self._A[self._fill_r, self._fill_c] = vals
+        # A row without a slack cannot exceed |A_r|_1 u_max inside the box, so
+        # capping its bound there leaves the feasible set unchanged; it keeps
+        # far-away barriers (gamma h^3 ~ 1e3) from inflating OSQP's relative
+        # tolerance for the rows that matter.
+        capped = self._capped_rows
+        cap = np.abs(self._A[capped, :8]).sum(axis=1) * prm.u_max + 1.0
+        np.minimum(upper[capped], cap, out=cap)
+        upper[capped] = cap
         return QpResult(
             u=np.zeros((4, 2)), slack=np.zeros(2), status="unsolved", fallback=False,
             iterations=0, lambda_weights=weights, lambda_points=points,
@@ -494,7 +516,7 @@ class CbfQp:
                 wrong = sign * nu  # > 0: multiplier mu = -nu has the wrong sign
                 worst = int(np.argmax(wrong))
                 if wrong[worst] <= ACTIVE_TOL * (1.0 + float(np.max(np.abs(nu)))):
-                    return x
+                    return x if self._violation(x) <= FEASIBILITY_TOL else None
                 row = np.flatnonzero(working)[worst]
                 working[row] = at_upper[row] = False
                 continue
@@ -530,7 +552,7 @@ class CbfQp:
             a = self._A[active]
             b = np.where(upper_active, self._upper, self._lower)[active]
             a_pinv = a * self._p_inv
-            nu = np.linalg.lstsq(a_pinv @ a.T, b, rcond=None)[0]
+            nu = _solve_gram(a_pinv @ a.T, b)
             x = a_pinv.T @ nu
             # mu = -nu must be >= 0 at an upper bound, <= 0 at a lower bound.
             sign[:] = np.where(upper_active, 1.0, -1.0)
@@ -546,7 +568,8 @@ class CbfQp:
             over[active], under[active] = -np.inf, -np.inf
             row_over, row_under = int(np.argmax(over)), int(np.argmax(under))
             if max(over[row_over], under[row_under]) <= FEASIBILITY_TOL:
-                return x if np.all(np.isfinite(x)) else None
+                # The active rows hold by construction; verify all rows anyway.
+                return x if self._violation(x) <= FEASIBILITY_TOL else None
             if over[row_over] >= under[row_under]:
                 active[row_over] = upper_active[row_over] = True
             else:

@@ -87,6 +87,30 @@ def _closest_boundary_points(a: np.ndarray, ab: np.ndarray, ab2: np.ndarray,
     return LambdaPoints(weights, points, np.sqrt(dist2[rows, best]))
 
 
+def lambda_points_batch(p: np.ndarray, centers: np.ndarray) -> LambdaPoints:
+    """:func:`lambda_points` for every sample of a trajectory at once.
+
+    Args:
+        p: (T, 4, 2) [m]. centers: (M, 2) [m].
+    Returns:
+        weights (T, M, 4), points (T, M, 2), distances (T, M).
+    """
+    a = p[:, EDGES[:, 0], :]  # (T, 4, 2)
+    ab = p[:, EDGES[:, 1], :] - a
+    ac = centers[None, :, None, :] - a[:, None, :, :]  # (T, M, 4, 2)
+    t = np.clip((ac * ab[:, None]).sum(-1) / (ab * ab).sum(-1)[:, None, :], 0.0, 1.0)
+    offset = t[..., None] * ab[:, None] - ac  # closest point minus centre
+    dist2 = (offset * offset).sum(-1)  # (T, M, 4)
+    best = dist2.argmin(axis=2)  # (T, M)
+    tt, mm = np.meshgrid(np.arange(p.shape[0]), np.arange(centers.shape[0]), indexing="ij")
+    t_best = t[tt, mm, best]
+    weights = np.zeros((p.shape[0], centers.shape[0], 4))
+    weights[tt, mm, EDGES[best, 0]] = 1.0 - t_best
+    weights[tt, mm, EDGES[best, 1]] += t_best
+    points = centers[None] + offset[tt, mm, best]
+    return LambdaPoints(weights, points, np.sqrt(dist2[tt, mm, best]))
+
+
 def signed_distance_to_polygon(p: np.ndarray, centers: np.ndarray) -> np.ndarray | float:
     """Distance from each centre to the filled polygon, negative inside [m].
 

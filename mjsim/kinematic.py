@@ -27,10 +27,11 @@ def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
     """Nearest (to first order) positions with all four edge lengths d.
 
     Gauss-Newton on c(p) = |p_i - p_j| - d with the minimum-norm step
-    dp = -J^T (J J^T)^-1 c.
+    dp = -J^T (J J^T)^-1 c; it converges quadratically, so from a drift of
+    1e-5 m one iteration leaves ~1e-10 m.
 
     Args:
-        p: (4, 2) [m]. d: edge length [m].
+        p: (4, 2) [m]. d: edge length [m]. iterations: Gauss-Newton steps.
     Returns:
         Projected positions, (4, 2) [m].
     """
@@ -38,15 +39,15 @@ def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
     jac = np.zeros((4, 8))
     for _ in range(iterations):
         e = q[EDGES[:, 0]] - q[EDGES[:, 1]]
-        length = np.linalg.norm(e, axis=1)
+        length = np.sqrt((e * e).sum(axis=1))
         e_hat = e / length[:, None]
-        for row, (i, j) in enumerate(EDGES):
-            jac[row] = 0.0
-            jac[row, 2 * i:2 * i + 2] = e_hat[row]
-            jac[row, 2 * j:2 * j + 2] = -e_hat[row]
-        step = jac.T @ np.linalg.solve(jac @ jac.T, length - d)
-        q -= step.reshape(4, 2)
+        jac[_JAC_ROWS, _JAC_COLS] = np.concatenate((e_hat, -e_hat), axis=1).ravel()
+        q -= (jac.T @ np.linalg.solve(jac @ jac.T, length - d)).reshape(4, 2)
     return q
+
+
+_JAC_ROWS = np.repeat(np.arange(4), 4)
+_JAC_COLS = np.array([[2 * i, 2 * i + 1, 2 * j, 2 * j + 1] for i, j in EDGES]).ravel()
 
 
 def run_kinematic(scenario: Scenario, duration: float | None = None,

@@ -18,7 +18,7 @@ import numpy as np
 
 from controllers.cbf_qp import CbfQp
 from controllers.flight import FlightController, FlightGains
-from controllers.geometry import lambda_points
+from controllers.geometry import lambda_points_batch
 from controllers.vehicle import QuadrotorParams
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
 from mjsim.guidance import qp_params
@@ -31,6 +31,7 @@ FEEDFORWARD_WINDOW = 5
 
 _WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_INERTIA,
              mujoco.mjtWarning.mjWARN_CNSTRFULL, mujoco.mjtWarning.mjWARN_CONTACTFULL)
+_WARNING_INDEX = np.array([int(w) for w in _WARNINGS])
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,7 @@ class Plant:
         self.data = mujoco.MjData(self.model)
         ids: SceneIds = self.ids
         self.actuator_index = ids.actuators.ravel()
+        self._qvel_rows = ids.qvel_adr[:, None] + np.arange(6)
         self.payload_mass = effective_payload_mass(payload_mass)
         mujoco.mj_forward(self.model, self.data)
 
@@ -88,18 +90,22 @@ class Plant:
         return self.data.site_xpos[self.ids.hardpoint_sites]
 
     def hardpoint_velocities(self) -> np.ndarray:
-        """World linear velocity of each hardpoint, (4, 3) [m/s]."""
-        out = np.empty((4, 3))
-        vel = np.empty(6)
-        for k, site in enumerate(self.ids.hardpoint_sites):
-            mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, int(site),
-                                     vel, 0)
-            out[k] = vel[3:]
-        return out
+        """World linear velocity of each hardpoint, (4, 3) [m/s]:
+        v_com + (R w_body) x (x_hardpoint - x_com), from the free joints."""
+        ids, data = self.ids, self.data
+        qvel = data.qvel[self._qvel_rows]  # (4, 6): linear world, angular body
+        rotation = data.xmat[ids.vehicle_bodies].reshape(4, 3, 3)
+        omega = np.einsum("kij,kj->ki", rotation, qvel[:, 3:])
+        arm = data.site_xpos[ids.hardpoint_sites] - data.xipos[ids.vehicle_bodies]
+        return qvel[:, :3] + np.cross(omega, arm)
 
     def warnings(self) -> list[str]:
-        return [f"MuJoCo warning {w.name} ({self.data.warning[w].number}x)"
-                for w in _WARNINGS if self.data.warning[w].number > 0]
+        """Names of the MuJoCo warnings raised so far (cheap when there are none)."""
+        counts = self.data.warning.number
+        if not counts[_WARNING_INDEX].any():
+            return []
+        return [f"MuJoCo warning {w.name} ({counts[int(w)]}x)" for w in _WARNINGS
+                if counts[int(w)] > 0]
 
 
 def flight_gains(scenario: Scenario, compensation: str) -> FlightGains:
@@ -180,7 +186,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         measured = hard[:, :2]
         if use_reference and k > 0:
             # Kinematic model p_dot = u for the reference, pulled toward the plant.
-            reference = project_edges(reference + u * period + anchor * (measured - reference), d)
+            reference = project_edges(reference + u * period + anchor * (measured - reference), d,
+                                      iterations=1)
         result = qp.solve(reference if use_reference else measured.copy())
         u = result.u
         if use_reference:
@@ -198,12 +205,6 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         p_log[k], u_log[k], cmd_log[k], ref_log[k], hard_log[k] = (
             measured, u, v_cmd, reference if use_reference else measured, hard)
         vel_log[k] = plant.hardpoint_velocities()
-        if m_obs:
-            measured_lam = lambda_points(measured, centers)
-            h_obs[k] = measured_lam.distances - radii
-            lam[k] = measured_lam.points
-        d13 = float(np.linalg.norm(measured[0] - measured[2]))
-        h_shape[k] = (d13 - g.delta_min) * (g.delta_max - d13)
         slack[k] = result.slack
         if options.record_state:
             qpos_log[k] = qpos
@@ -234,6 +235,13 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     wall = time.perf_counter() - start
     if fallback.sum() > len([e for e in events if "QP" in e]):
         events.append(f"... {int(fallback.sum())} QP fallbacks in total")
+
+    # Barriers on the measured state, after the run (vectorized over samples).
+    measured_lam = lambda_points_batch(p_log[:n], centers)
+    h_obs[:n] = measured_lam.distances - radii
+    lam[:n] = measured_lam.points
+    d13 = np.linalg.norm(p_log[:n, 0] - p_log[:n, 2], axis=1)
+    h_shape[:n] = (d13 - g.delta_min) * (g.delta_max - d13)
 
     steps_done = max(1, (n - 1) * substeps)
     extra = {
