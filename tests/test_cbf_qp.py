@@ -207,7 +207,11 @@ def test_row_bounds_and_slack_columns(params: QpParams, safety_params: QpParams)
             for r, (i, j) in enumerate(EDGES.tolist()):
                 rhs = -prm.edge_stabilization * (norm(p[i] - p[j]) - prm.edge_length)
                 assert lo[r] == up[r] == pytest.approx(rhs, rel=rtol, abs=1e-15)
-            assert up[qp.row_shape] == pytest.approx(prm.eta * h_shape(p, prm) ** 3, rel=rtol)
+            # Rows without a slack may have their bound capped at the largest value
+            # A_r u can take inside the box (|A_r|_1 u_max, + 1): same feasible set.
+            box_cap = np.abs(A[:, :8]).sum(axis=1) * prm.u_max + 1.0
+            assert up[qp.row_shape] == pytest.approx(
+                min(prm.eta * h_shape(p, prm) ** 3, box_cap[qp.row_shape]), rel=rtol)
             assert lo[qp.row_shape] == -np.inf
             p_cT = p.mean(axis=0) - np.array(prm.target)
             assert up[qp.row_clf_target] == pytest.approx(-prm.beta_T * p_cT @ p_cT, rel=rtol)
@@ -220,14 +224,17 @@ def test_row_bounds_and_slack_columns(params: QpParams, safety_params: QpParams)
             # Obstacles: gamma h^3 (+ kappa h, the physics-only linear term) with h from lambda*.
             h = lambda_points(p, centers).distances - radii
             kappa = prm.barrier_linear_gain
-            np.testing.assert_allclose(up[qp.row_obstacles], prm.gamma * h**3 + kappa * h,
-                                       rtol=1e-10)
+            np.testing.assert_allclose(
+                up[qp.row_obstacles],
+                np.minimum(prm.gamma * h**3 + kappa * h, box_cap[qp.row_obstacles]), rtol=1e-10)
             assert np.all(lo[qp.row_obstacles] == -np.inf)
             if prm.vehicle_radius > 0:
                 dist = np.linalg.norm(p[None] - centers[:, None], axis=2)  # (M, 4)
                 hv = (dist - radii[:, None] - prm.vehicle_radius).ravel()
-                np.testing.assert_allclose(up[qp.row_vehicles], prm.gamma * hv**3 + kappa * hv,
-                                           rtol=1e-10)
+                np.testing.assert_allclose(
+                    up[qp.row_vehicles],
+                    np.minimum(prm.gamma * hv**3 + kappa * hv, box_cap[qp.row_vehicles]),
+                    rtol=1e-10)
             # Box: identity on u, +-u_max.
             np.testing.assert_array_equal(A[qp.row_box], np.c_[np.eye(8), np.zeros((8, 2))])
             np.testing.assert_array_equal(lo[qp.row_box], -prm.u_max)
