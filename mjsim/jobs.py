@@ -53,6 +53,7 @@ def fly_job(scenario: Scenario, out: Path, options: "PhysicsOptions",
                                      "payload_mass": options.payload_mass,
                                      "compensation": options.compensation})
     log.save(out / "log.npz")
+    save_model(out / "model.mjb", scenario, float(log.extra["payload_mass_kg"]))
     atomic_write_json(out / "metrics.json", metrics)
     write_paper_figures(log, scenario, out)
     fig_edge_drift(log, scenario, out / "fig_edge_drift.png")
@@ -70,3 +71,17 @@ def write_run_inputs(out: Path, scenario: Scenario, options: dict[str, Any]) -> 
     rebuild the model and re-render the run without simulating again."""
     atomic_write_bytes(out / "scenario.toml", scenario_to_toml(scenario).encode())
     atomic_write_json(out / "run.json", options)
+
+
+def save_model(path: Path, scenario: Scenario, payload_mass: float) -> None:
+    """The compiled plant as MJB, so ``mjsim render`` replays exactly what flew."""
+    import os
+
+    import mujoco
+
+    from mjsim.assembly import compile_scene
+
+    model, _ = compile_scene(scenario, payload_mass)
+    tmp = path.with_name(f".{path.name}.tmp")
+    mujoco.mj_saveModel(model, str(tmp), None)
+    os.replace(tmp, path)

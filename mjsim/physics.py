@@ -182,6 +182,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     start = time.perf_counter()
     n = samples
     for k in range(samples):
+        # mj_step leaves the positions of the state before its integration;
+        # bring them up to the current qpos before anything reads them.
+        mujoco.mj_kinematics(model, data)
         hard = plant.hardpoints().copy()
         measured = hard[:, :2]
         if use_reference and k > 0:
