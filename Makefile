@@ -21,6 +21,7 @@ $(TEST_VENV)/.installed: pyproject.toml
 
 demo: $(DEMO_VENV)/.installed
 	$(DEMO_VENV)/bin/mjsim kinematic --out out/paper-kinematic
+	$(DEMO_VENV)/bin/mjsim fly --out out/paper --video
 
 test: $(TEST_VENV)/.installed
 	$(TEST_VENV)/bin/python -m pytest -q
