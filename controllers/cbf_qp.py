@@ -33,9 +33,8 @@ the matrix values and bounds and warm-starts from the previous solution.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
@@ -338,7 +337,7 @@ class CbfQp:
                 # segment p_i + t (p_j - p_i); (ex, ey) = p_i - p_j
                 ax, ay = ox - xs[i], oy - ys[i]
                 t = -(ax * ex[r] + ay * ey[r]) / (ln[r] * ln[r])
-                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                t = 0.0 if t < 0.0 else (min(t, 1.0))
                 px, py = xs[i] - t * ex[r], ys[i] - t * ey[r]
                 dist2 = (px - ox) ** 2 + (py - oy) ** 2
                 if dist2 < best[0]:

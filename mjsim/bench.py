@@ -16,7 +16,7 @@ import mujoco
 
 from mjsim.bench_qp import bench_qp
 from mjsim.kinematic import run_kinematic
-from mjsim.physics import Plant, PhysicsOptions, run_physics
+from mjsim.physics import PhysicsOptions, Plant, run_physics
 from mjsim.runlog import atomic_write_json
 from mjsim.scenario import Scenario
 

@@ -7,11 +7,11 @@ clearance), 4 deadlock, 5 simulation unstable.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 EXIT_OK, EXIT_INPUT, EXIT_UNSAFE, EXIT_STUCK, EXIT_UNSTABLE = 0, 2, 3, 4, 5
 

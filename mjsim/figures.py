@@ -7,12 +7,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from controllers.geometry import EDGES  # noqa: E402
-from mjsim.runlog import RunLog  # noqa: E402
-from mjsim.scenario import Scenario  # noqa: E402
+from controllers.geometry import EDGES
+from mjsim.runlog import RunLog
+from mjsim.scenario import Scenario
 
 UAV_COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd")
 SNAPSHOT_TIMES = (0.0, 5.0, 100.0)

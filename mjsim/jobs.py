@@ -33,7 +33,7 @@ def kinematic_job(scenario: Scenario, out: Path, quiet: bool = False) -> dict[st
     return metrics
 
 
-def fly_job(scenario: Scenario, out: Path, options: "PhysicsOptions",
+def fly_job(scenario: Scenario, out: Path, options: PhysicsOptions,
             quiet: bool = False) -> dict[str, Any]:
     """``mjsim fly``: the physics run plus its kinematic twin for comparison.
 

@@ -69,7 +69,7 @@ class RunLog:
         atomic_write_bytes(path, buffer.getvalue())
 
     @classmethod
-    def load(cls, path: Path) -> "RunLog":
+    def load(cls, path: Path) -> RunLog:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
         meta = json.loads(str(arrays.pop("meta_json")))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -234,7 +234,7 @@ class Scenario:
         """(M,) [m]."""
         return np.array([o.radius for o in self.obstacles], dtype=float)
 
-    def with_overrides(self, **changes: Any) -> "Scenario":
+    def with_overrides(self, **changes: Any) -> Scenario:
         """A re-validated copy with ``section.key`` overrides, e.g.
         ``{"payload.mass": 2.0}``.
 
@@ -392,11 +392,11 @@ class _Table:
             raise ScenarioError(f"{self.key(name)}: expected {count} [x, y] points, got {value!r}")
         return tuple(_as_point(p, f"{self.key(name)}[{i}]") for i, p in enumerate(value))
 
-    def table(self, name: str, required: bool = False) -> "_Table":
+    def table(self, name: str, required: bool = False) -> _Table:
         value = self._get(name, {}, required=required)
         return _Table(value, self.key(name))
 
-    def array_of_tables(self, name: str) -> list["_Table"]:
+    def array_of_tables(self, name: str) -> list[_Table]:
         value = self._get(name, [], required=False)
         if not isinstance(value, list):
             raise ScenarioError(f"{self.key(name)}: expected an array of tables, got {value!r}")

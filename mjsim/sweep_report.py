@@ -121,8 +121,9 @@ def summary_text(outcomes: Sequence[RunOutcome], title: str, duration_s: float,
     failed = sum(o.status != "ok" for o in outcomes)
     header = (f"{len(outcomes)} runs ({failed} failed), {duration_s:g} s simulated each; "
               f"mjsim {code.get('mjsim_version')}, source {code.get('source_sha256', '')[:12]}.")
-    rule = ("Safe: the run finished, stayed stable, had zero collisions and every "
-            "obstacle clearance > 0.")
+    rule = ("Safe: the run finished, stayed stable, had zero collisions, every "
+            "obstacle clearance > 0, and every hardpoint stayed within "
+            f"{ALTITUDE_LOSS_M:g} m of its altitude (it carried the payload).")
     lines = [f"# Payload sweep: {title}", "", header, "", rule, ""]
     for mode, runs in _by_mode(outcomes).items():
         best = largest_safe_mass(runs)
