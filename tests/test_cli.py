@@ -193,3 +193,35 @@ def test_unsafe_result_gives_a_nonzero_exit_unless_allowed(tmp_path: Path, capsy
     unsafe = min(metrics["obstacle_clearance_min_m"]) <= 0
     assert code == (EXIT_UNSAFE if unsafe else EXIT_STUCK)
     capsys.readouterr()
+
+
+def test_instability_stops_the_run_with_a_message_and_a_partial_log(tmp_path: Path, capsys,
+                                                                     monkeypatch) -> None:
+    """A state that turns non-finite mid-run (injected after 1.5 s of steps) must
+    stop the run with a message, keep the log up to there, and exit 5."""
+    import mujoco
+
+    import mjsim.physics
+    from mjsim.cli import EXIT_UNSTABLE
+    from mjsim.runlog import RunLog
+
+    real_step = mujoco.mj_step
+    calls = {"n": 0}
+
+    def diverging_step(model, data, *args):
+        real_step(model, data, *args)
+        calls["n"] += 1
+        if calls["n"] == 1500:
+            data.qpos[0] = np.nan
+
+    monkeypatch.setattr(mjsim.physics.mujoco, "mj_step", diverging_step)
+    code = main(["fly", "--out", str(tmp_path / "out"), "--duration", "5"])
+    out = capsys.readouterr().out
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    log = RunLog.load(tmp_path / "out" / "log.npz")
+    assert code == EXIT_UNSTABLE
+    assert metrics["unstable"] is True
+    assert "simulation unstable" in out and "non-finite state" in out
+    # Partial: samples up to the last good one (t = 1.49 s), all finite.
+    assert log.t[-1] == pytest.approx(1.49)
+    assert np.all(np.isfinite(log.extra["qpos"]))
