@@ -442,8 +442,11 @@ class CbfQp:
         self._solver.setup(self._P, np.zeros(10), A0, self._lower, self._upper, **OSQP_SETTINGS)
 
     def _violation(self, x: np.ndarray) -> float:
+        """Largest amount by which A x leaves [lower, upper]."""
         ax = self._A @ x
-        return max(float(np.max(self._lower - ax)), float(np.max(ax - self._upper)))
+        over = ax - self._upper
+        np.maximum(over, self._lower - ax, out=over)
+        return float(over.max())
 
     def _certified(self, solution: object) -> np.ndarray | None:
         """A feasible, optimal point from this OSQP result, or None.
