@@ -16,7 +16,7 @@ $(DEMO_VENV)/.installed: pyproject.toml
 $(TEST_VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(TEST_VENV)
 	$(TEST_VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(TEST_VENV)/bin/python -m pip install --quiet -e '.[test,cluster]'
+	$(TEST_VENV)/bin/python -m pip install --quiet -e '.[test,cluster,parquet]'
 	touch $@
 
 demo: $(DEMO_VENV)/.installed

@@ -174,7 +174,8 @@ def _solve_gram(gram: np.ndarray, b: np.ndarray) -> np.ndarray:
     (a rank-deficient, degenerate active set)."""
     try:
         nu = np.linalg.solve(gram, b)
-        if np.all(np.isfinite(nu)) and np.allclose(gram @ nu, b, rtol=1e-9, atol=1e-10):
+        residual = np.abs(gram @ nu - b).max()
+        if residual <= 1e-10 + 1e-9 * np.abs(b).max():  # false for NaN too
             return nu
     except np.linalg.LinAlgError:
         pass

@@ -25,6 +25,9 @@ from typing import Any
 import numpy as np
 
 from controllers.cbf_qp import OSQP_SETTINGS, CbfQp, QpParams
+
+CVXPY_MAX_ITER = 4000
+"""OSQP's default iteration cap, used on the cvxpy side."""
 from controllers.geometry import EDGES, lambda_points
 from mjsim.guidance import qp_params
 from mjsim.scenario import Scenario
@@ -65,8 +68,11 @@ class CvxpyQp:
 
     Args:
         params: QP parameters.
-        solver_options: Passed to ``problem.solve``; defaults match
-            ``controllers.cbf_qp.OSQP_SETTINGS`` (eps 1e-7, no OSQP polish).
+        solver_options: Passed to ``problem.solve``; defaults: the tolerances
+            of ``controllers.cbf_qp.OSQP_SETTINGS`` (eps 1e-7, no OSQP polish)
+            and OSQP's own default iteration cap (4000): CbfQp stops ADMM
+            earlier because it certifies inexact iterates with an active-set
+            step, which a plain cvxpy user does not have.
     """
 
     def __init__(self, params: QpParams, solver_options: dict[str, Any] | None = None) -> None:
@@ -78,7 +84,7 @@ class CvxpyQp:
         polish_key = "polish" if int(osqp.__version__.split(".")[0]) < 1 else "polishing"
         self.solver_options: dict[str, Any] = {
             "eps_abs": OSQP_SETTINGS["eps_abs"], "eps_rel": OSQP_SETTINGS["eps_rel"],
-            "max_iter": OSQP_SETTINGS["max_iter"], polish_key: False,
+            "max_iter": CVXPY_MAX_ITER, polish_key: False,
         }
         self.solver_options.update(solver_options or {})
         self._centers = np.array(params.obstacle_centers, dtype=float).reshape(-1, 2)

@@ -95,9 +95,10 @@ class Plant:
         ids, data = self.ids, self.data
         qvel = data.qvel[self._qvel_rows]  # (4, 6): linear world, angular body
         rotation = data.xmat[ids.vehicle_bodies].reshape(4, 3, 3)
-        omega = np.einsum("kij,kj->ki", rotation, qvel[:, 3:])
-        arm = data.site_xpos[ids.hardpoint_sites] - data.xipos[ids.vehicle_bodies]
-        return qvel[:, :3] + np.cross(omega, arm)
+        w = (rotation @ qvel[:, 3:, None])[..., 0]  # world angular velocity
+        r = data.site_xpos[ids.hardpoint_sites] - data.xipos[ids.vehicle_bodies]
+        wxr = w[:, [1, 2, 0]] * r[:, [2, 0, 1]] - w[:, [2, 0, 1]] * r[:, [1, 2, 0]]
+        return qvel[:, :3] + wxr
 
     def warnings(self) -> list[str]:
         """Names of the MuJoCo warnings raised so far (cheap when there are none)."""

@@ -196,3 +196,22 @@ def test_paper_full_run_meets_every_invariant() -> None:
     assert metrics["diag13_max_m"] <= scenario.guidance.delta_max
     assert metrics["final_centroid_error_m"] <= 0.1
     assert metrics["final_standoff_error_m"] <= 0.1
+
+
+def test_hardpoint_velocity_matches_mujoco_object_velocity() -> None:
+    """The vectorized v_com + w x r against MuJoCo's own mj_objectVelocity."""
+    from mjsim.physics import Plant
+
+    scenario = load_scenario()
+    plant = Plant(scenario, scenario.payload.mass)
+    rng = np.random.default_rng(3)
+    for k in range(4):  # spin and move every vehicle
+        plant.data.qvel[plant.ids.qvel_adr[k]:plant.ids.qvel_adr[k] + 6] = rng.normal(size=6)
+    mujoco.mj_forward(plant.model, plant.data)
+    expected = np.zeros((4, 3))
+    buffer = np.zeros(6)
+    for k, site in enumerate(plant.ids.hardpoint_sites):
+        mujoco.mj_objectVelocity(plant.model, plant.data, mujoco.mjtObj.mjOBJ_SITE, int(site),
+                                 buffer, 0)
+        expected[k] = buffer[3:]
+    np.testing.assert_allclose(plant.hardpoint_velocities(), expected, atol=1e-12)
