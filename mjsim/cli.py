@@ -25,30 +25,24 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(message)
 
 
-def _positive_float(option: str) -> Callable[[str], float]:
+def _number(minimum: float, strict: bool) -> Callable[[str], float]:
+    """argparse type: a finite number > minimum (strict) or >= minimum."""
+    rule = "a positive finite number" if strict else f"a finite number >= {minimum:g}"
+
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
-        if not (value > 0 and value < float("inf")):
-            raise argparse.ArgumentTypeError("must be a positive finite number, "
-                                             f"got {text!r}")
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        ok = value > minimum if strict else value >= minimum
+        if not (ok and value < float("inf")):
+            raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
         return value
     return parse
 
 
-def _non_negative_float(option: str) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
-        if not (value >= 0 and value < float("inf")):
-            raise argparse.ArgumentTypeError("must be a finite number >= 0, "
-                                             f"got {text!r}")
-        return value
-    return parse
+_positive_float = _number(0.0, strict=True)
+_non_negative_float = _number(0.0, strict=False)
 
 
 def writable_dir(path: Path, option: str = "--out") -> Path:
@@ -177,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("kinematic", help="fly the kinematic model (eq. (1)) and write figures")
     scenario_arg(p)
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--duration", type=_positive_float("--duration"), help="simulated time [s]")
+    p.add_argument("--duration", type=_positive_float, help="simulated time [s]")
     p.add_argument("--allow-unsafe", action="store_true",
                    help="exit 0 even if a clearance is negative")
     p.set_defaults(func=cmd_kinematic)
@@ -185,8 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fly", help="fly the MuJoCo plant (QP -> flight controller -> rotors)")
     scenario_arg(p)
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--duration", type=_positive_float("--duration"), help="simulated time [s]")
-    p.add_argument("--payload-mass", type=_non_negative_float("--payload-mass"),
+    p.add_argument("--duration", type=_positive_float, help="simulated time [s]")
+    p.add_argument("--payload-mass", type=_non_negative_float,
                    help="total payload mass [kg] (0: as light as MuJoCo allows)")
     p.add_argument("--compensation", choices=("none", "feedforward"),
                    help="payload compensation of the flight controller")
@@ -209,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("model", help="export the assembled MJCF scene")
     scenario_arg(p)
     p.add_argument("--out", required=True, help="scene XML path")
-    p.add_argument("--payload-mass", type=_non_negative_float("--payload-mass"),
+    p.add_argument("--payload-mass", type=_non_negative_float,
                    help="total payload mass [kg]")
     p.set_defaults(func=cmd_model)
 

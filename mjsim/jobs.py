@@ -26,10 +26,7 @@ def kinematic_job(scenario: Scenario, out: Path, quiet: bool = False) -> dict[st
     atomic_write_json(out / "metrics.json", metrics)
     write_paper_figures(log, scenario, out)
     if not quiet:
-        print("\n".join(summary_lines(metrics)))
-        for event in log.events:
-            print(f"  event: {event}")
-        print(f"  wrote {out}/metrics.json, log.npz, fig4/5/6 PNGs")
+        _print_summary(metrics, log.events, f"{out}/metrics.json, log.npz, fig4/5/6 PNGs")
     return metrics
 
 
@@ -59,11 +56,15 @@ def fly_job(scenario: Scenario, out: Path, options: PhysicsOptions,
     fig_edge_drift(log, scenario, out / "fig_edge_drift.png")
     fig_paths_overlay(log, twin, scenario, out / "fig_paths_overlay.png")
     if not quiet:
-        print("\n".join(summary_lines(metrics)))
-        for event in log.events:
-            print(f"  event: {event}")
-        print(f"  wrote {out}/metrics.json, log.npz and figures")
+        _print_summary(metrics, log.events, f"{out}/metrics.json, log.npz and figures")
     return metrics
+
+
+def _print_summary(metrics: dict[str, Any], events: list[str], written: str) -> None:
+    print("\n".join(summary_lines(metrics)))
+    for event in events:
+        print(f"  event: {event}")
+    print(f"  wrote {written}")
 
 
 def write_run_inputs(out: Path, scenario: Scenario, options: dict[str, Any]) -> None:

@@ -121,8 +121,8 @@ def paper_short_run():
     return scenario, log, compute_metrics(log, scenario)
 
 
-def test_paper_short_run_is_safe_on_the_mujoco_state(paper_short_run) -> None:
-    scenario, log, metrics = paper_short_run
+def assert_safe_on_the_mujoco_state(scenario, log, metrics) -> None:
+    """The issue's invariants for the default configuration."""
     assert not metrics["unstable"], log.events
     assert metrics["collisions"] == 0
     assert min(metrics["obstacle_clearance_min_m"]) > 0
@@ -131,6 +131,10 @@ def test_paper_short_run_is_safe_on_the_mujoco_state(paper_short_run) -> None:
     assert scenario.guidance.delta_min <= metrics["diag13_min_m"]
     assert metrics["diag13_max_m"] <= scenario.guidance.delta_max
     assert metrics["qp_failures"] == 0
+
+
+def test_paper_short_run_is_safe_on_the_mujoco_state(paper_short_run) -> None:
+    assert_safe_on_the_mujoco_state(*paper_short_run)
 
 
 def test_clearance_metric_matches_an_independent_brute_force(paper_short_run) -> None:
@@ -188,12 +192,7 @@ def test_paper_full_run_meets_every_invariant() -> None:
     scenario = load_scenario()
     log = run_physics(scenario, PhysicsOptions(record_state=False))
     metrics = compute_metrics(log, scenario)
-    assert not metrics["unstable"], log.events
-    assert metrics["collisions"] == 0
-    assert min(metrics["obstacle_clearance_min_m"]) > 0
-    assert metrics["edge_length_drift_max_m"] <= 1e-3
-    assert scenario.guidance.delta_min <= metrics["diag13_min_m"]
-    assert metrics["diag13_max_m"] <= scenario.guidance.delta_max
+    assert_safe_on_the_mujoco_state(scenario, log, metrics)
     assert metrics["final_centroid_error_m"] <= 0.1
     assert metrics["final_standoff_error_m"] <= 0.1
 
