@@ -9,14 +9,12 @@ TEST_VENV := .venv-test
 
 $(DEMO_VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(DEMO_VENV)
-	$(DEMO_VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(DEMO_VENV)/bin/python -m pip install --quiet -e .
+	$(DEMO_VENV)/bin/pip install -e .
 	touch $@
 
 $(TEST_VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(TEST_VENV)
-	$(TEST_VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(TEST_VENV)/bin/python -m pip install --quiet -e '.[test,cluster,parquet]'
+	$(TEST_VENV)/bin/pip install -e '.[test,cluster,parquet]'
 	touch $@
 
 demo: $(DEMO_VENV)/.installed
