@@ -465,11 +465,15 @@ class CbfQp:
             return None
         if info.status_val == osqp.SolverStatus.OSQP_SOLVED and self._violation(x) <= FEASIBILITY_TOL:
             return x
-        for upper_active, active in (self._active_from_dual(y), self._active_from_primal(x)):
-            refined = self._active_set(upper_active, active)
-            if refined is not None:
-                return refined
-        return self._primal_active_set()
+        try:
+            for upper_active, active in (self._active_from_dual(y),
+                                         self._active_from_primal(x)):
+                refined = self._active_set(upper_active, active)
+                if refined is not None:
+                    return refined
+            return self._primal_active_set()
+        except np.linalg.LinAlgError:  # numerically singular working set: not certified
+            return None
 
     def _active_from_dual(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(upper-active, active) row masks from OSQP's dual y."""
@@ -499,7 +503,7 @@ class CbfQp:
         A, lower, upper = self._A, self._lower, self._upper
         eq = self._is_equality
         a_eq = A[eq]
-        x = a_eq.T @ np.linalg.solve(a_eq @ a_eq.T, upper[eq])
+        x = a_eq.T @ _solve_gram(a_eq @ a_eq.T, upper[eq])
         ax = A @ x
         x[8] = max(0.0, ax[self.row_clf_target] - upper[self.row_clf_target])
         x[9] = max(0.0, ax[self.row_clf_circle] - upper[self.row_clf_circle])
@@ -511,7 +515,7 @@ class CbfQp:
             a = A[working]
             b = np.where(at_upper, upper, lower)[working]
             a_pinv = a * self._p_inv
-            nu = np.linalg.solve(a_pinv @ a.T, b)
+            nu = _solve_gram(a_pinv @ a.T, b)
             step = a_pinv.T @ nu - x
             if float(np.max(np.abs(step))) <= 1e-12:
                 sign = np.where(at_upper, 1.0, -1.0)[working]
