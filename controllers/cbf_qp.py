@@ -50,10 +50,12 @@ OSQP_SETTINGS = dict(
     warm_starting=True,
     verbose=False,
 )
-"""OSQP settings. At these tolerances over 99% of the iterates of the paper
-run already meet every row to FEASIBILITY_TOL; the rest are polished on
-their active set (:meth:`CbfQp._certified`). OSQP's own polishing is off:
-it regularizes the KKT system and misses bounds by ~1e-6 here."""
+"""OSQP settings. Most iterates of the kinematic paper run meet every row to
+FEASIBILITY_TOL as they are; the rest, and about half of the physics run's
+(vehicle rows, LP-like states), are finished by the active-set steps of
+:meth:`CbfQp._certified`, which is why ADMM is capped at 200 iterations
+rather than OSQP's default 4000. OSQP's own polishing is off: it
+regularizes the KKT system and misses bounds by ~1e-6 here."""
 
 FEASIBILITY_TOL = 1e-6
 """Largest constraint violation an accepted solution may have [row units]."""

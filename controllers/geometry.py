@@ -28,11 +28,6 @@ class LambdaPoints(NamedTuple):
     distances: np.ndarray
 
 
-def edge_vectors(p: np.ndarray) -> np.ndarray:
-    """p_i - p_j for the ring edges (i, j), shape (4, 2) [m]."""
-    return p[EDGES[:, 0]] - p[EDGES[:, 1]]
-
-
 def edge_lengths(p: np.ndarray) -> np.ndarray:
     """|p_i - p_j| for the ring edges, shape (4,) [m]. Works on (..., 4, D)."""
     return np.linalg.norm(p[..., EDGES[:, 0], :] - p[..., EDGES[:, 1], :], axis=-1)

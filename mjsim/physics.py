@@ -1,10 +1,12 @@
 """Physics runner: the CBF-QP and the flight controller on the MuJoCo plant.
 
 Per physics step (dt = ``sim.timestep``) the flight controller maps the
-held velocity reference to rotor thrusts, which enter MuJoCo only through the
+held velocity command to rotor thrusts, which enter MuJoCo only through the
 rotor actuators (``data.ctrl``). Every ``control_substeps`` steps the QP is
-solved on the hardpoints' xy, the points where the booms are coupled, and its
-output is held (zero-order hold). Nothing else touches the state.
+solved and its output held (zero-order hold), either on the hardpoints' xy
+(``safety.guidance_input = "measured"``, and ``--paper-exact``) or on a
+kinematic reference formation started on them, which the vehicles then track
+(``"reference"``, the default; see README). Nothing else touches the state.
 """
 
 from __future__ import annotations
@@ -52,10 +54,6 @@ class PhysicsOptions:
     duration: float | None = None
     with_safety: bool = True
     record_state: bool = True
-
-
-class SimulationUnstable(RuntimeError):
-    """MuJoCo reported a warning or the state became non-finite."""
 
 
 class Plant:
