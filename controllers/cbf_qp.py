@@ -37,10 +37,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
 
 from controllers.geometry import EDGES
+from controllers.osqp_session import SOLVED, USABLE_STATUS, OsqpSession, OsqpSolution
 
 OSQP_SETTINGS = dict(
     eps_abs=1e-7,
@@ -76,11 +76,13 @@ ACTIVE_SET_ITERATIONS = 20
 PRIMAL_ACTIVE_SET_ITERATIONS = 100
 """Cap on the primal active-set iterations of the last-resort solve."""
 
-_USABLE_STATUS = (
-    osqp.SolverStatus.OSQP_SOLVED,
-    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-)
+EDGE_RHS_FLUSH = 1e-12
+"""Edge right-hand sides -k (|p_ij| - d) below this [m/s] are set to 0.
+
+They are round-off once the runner's projection has made the ring exact;
+flushing them keeps OSQP's lower bounds unchanged from step to step (so
+they need no update) and changes each row by < 1e-12, far below the 1e-7
+solver tolerance."""
 
 _NORM_EPS = 1e-12
 _EDGE_PAIRS = tuple((int(i), int(j)) for i, j in EDGES)
@@ -189,9 +191,12 @@ class CbfQp:
 
     Args:
         params: QP parameters.
+        use_public_api: Drive OSQP through ``osqp.OSQP``'s public
+            ``update``/``solve`` instead of the lean path of
+            :class:`~controllers.osqp_session.OsqpSession` (same iterates).
     """
 
-    def __init__(self, params: QpParams) -> None:
+    def __init__(self, params: QpParams, use_public_api: bool = False) -> None:
         self.params = params
         m_obs = params.num_obstacles
         self._centers = np.array(params.obstacle_centers, dtype=float).reshape(-1, 2)
@@ -239,12 +244,16 @@ class CbfQp:
         fill += [(self.row_obstacles.start + m, c) for m in range(m_obs) for c in range(8)]
         fill += [(self.row_vehicles.start + 4 * m + k, c) for m in range(n_vehicle // 4)
                  for k in range(4) for c in (2 * k, 2 * k + 1)]
-        self._fill_r, self._fill_c = (np.array(v, dtype=int) for v in zip(*fill))
+        fill_r, fill_c = (np.array(v, dtype=int) for v in zip(*fill))
+        self._fill_flat = fill_r * 10 + fill_c
+        self._nz_flat = self._nz_rows * 10 + self._nz_cols
+        self._num_state_rows = self.row_box.start  # rows whose bound _assemble writes
         self._target_xy = (float(self._target[0]), float(self._target[1]))
         self._obstacles = [(float(c[0]), float(c[1]), float(r))
                            for c, r in zip(self._centers, self._radii)]
         self._vehicle_obstacles = [(x, y, r + params.vehicle_radius) for x, y, r in self._obstacles]
         self._A = np.zeros((self.num_rows, 10))
+        self._A_flat = self._A.reshape(-1)  # a view: writes land in _A
         self._A[self.row_box, :8] = np.eye(8)
         self._A[self.row_clf_target, 8] = -1.0
         self._A[self.row_clf_circle, 9] = -1.0
@@ -257,15 +266,19 @@ class CbfQp:
         self._has_lower[self.row_box] = True
         self._is_equality = np.zeros(self.num_rows, dtype=bool)
         self._is_equality[self.row_edges] = True
-        self._capped_rows = np.r_[self.row_shape, np.arange(self.row_obstacles.start,
-                                                              self.row_vehicles.stop)]
+        self._edge_rhs: list[float] = []
+        self._lower_changed = False
+        self._previous_active: np.ndarray | tuple[np.ndarray, np.ndarray] | None = None
+        """The last certified solution's active set: OSQP's dual y, or the
+        (upper-active, active) masks of :meth:`_active_set`."""
+        self._use_public_api = use_public_api
 
         p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
         self._p_diag = p_diag
         self._p_inv = 1.0 / p_diag
         P = sp.diags(p_diag).tocsc()
         self._P = P
-        self._solver: osqp.OSQP | None = None
+        self._solver: OsqpSession | None = None
         self.failures = 0
         self.refinements = 0
         self.resetups = 0
@@ -279,170 +292,182 @@ class CbfQp:
         return ConstraintRows(self._A.copy(), self._lower.copy(), self._upper.copy(),
                               list(self.names))
 
-    def _assemble(self, p: np.ndarray) -> QpResult:
+    def _assemble(self, p: np.ndarray) -> tuple[np.ndarray, float]:
         """Fill the persistent row buffers at positions p (4, 2) [m].
 
         The geometry of four points is done in Python floats: at this size a
         float operation costs ~50 ns and a numpy call ~1-2 us, and this runs
-        at the control rate next to an OSQP solve of similar cost.
+        at the control rate next to an OSQP solve of similar cost. The values
+        are collected in lists and written with one call per buffer.
 
-        Returns a result stub holding this state's lambda*-points and
-        barrier values.
+        Returns:
+            (block, h_s): per obstacle [lambda*_m weights (4), p_lambda*_m (2),
+            h_m], shape (M, 7), and h_s of eq. (6).
         """
         prm = self.params
-        lower, upper = self._lower, self._upper
+        u_max = prm.u_max
         (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.tolist()
         xs, ys = (x1, x2, x3, x4), (y1, y2, y3, y4)
-        vals: list[float] = []
+        sqrt = math.sqrt
 
-        # Edge rows, eq. (4) with stabilization.
+        # Edge rows, eq. (4) with stabilization. Right-hand sides below
+        # EDGE_RHS_FLUSH are round-off of an exact ring and are set to 0, so
+        # that an unchanged ring leaves OSQP's lower bounds untouched.
         k_edge, d = prm.edge_stabilization, prm.edge_length
-        ex, ey, ln = [0.0] * 4, [0.0] * 4, [0.0] * 4
-        for r, (i, j) in enumerate(_EDGE_PAIRS):
+        edges = []  # (x_i, y_i, dx, dy, |p_ij|^2) per edge, for the lambda* search
+        vals: list[float] = []
+        rhs: list[float] = []
+        for i, j in _EDGE_PAIRS:
             dx, dy = xs[i] - xs[j], ys[i] - ys[j]
-            n = math.sqrt(dx * dx + dy * dy)
-            ex[r], ey[r], ln[r] = dx, dy, n
+            n2 = dx * dx + dy * dy
+            n = sqrt(n2)
+            edges.append((xs[i], ys[i], dx, dy, n2))
             ux, uy = dx / n, dy / n
             vals += (ux, uy, -ux, -uy)
-            lower[r] = upper[r] = -k_edge * (n - d)
+            r = -k_edge * (n - d)
+            rhs.append(r if abs(r) >= EDGE_RHS_FLUSH else 0.0)
+        upper = list(rhs)
 
         # Shape barrier, eq. (7).
         dx, dy = x1 - x3, y1 - y3
-        d13 = math.sqrt(dx * dx + dy * dy)
+        d13 = sqrt(dx * dx + dy * dy)
         h_s = (d13 - prm.delta_min) * (prm.delta_max - d13)
         g = -(prm.delta_min + prm.delta_max - 2.0 * d13) / d13
         vals += (g * dx, g * dy, -g * dx, -g * dy)
-        upper[4] = prm.eta * h_s ** 3
+        # Cap (see below): |A_r|_1 u_max + 1.
+        upper.append(min(prm.eta * h_s ** 3, 2.0 * abs(g) * (abs(dx) + abs(dy)) * u_max + 1.0))
 
         # CLF rows of (19), with the mean centroid.
         cx, cy = 0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4)
         tx, ty = cx - self._target_xy[0], cy - self._target_xy[1]
         vals += (tx, ty) * 4
-        upper[5] = -prm.beta_T * (tx * tx + ty * ty)
+        upper.append(-prm.beta_T * (tx * tx + ty * ty))
         qx, qy = x1 - cx, y1 - cy
-        r1c = math.sqrt(qx * qx + qy * qy)
+        r1c = sqrt(qx * qx + qy * qy)
         err = r1c - prm.standoff_radius
         s_c = err / max(r1c, _NORM_EPS)
         vx, vy = s_c * qx, s_c * qy
         vals += (0.75 * vx, 0.75 * vy) + (-0.25 * vx, -0.25 * vy) * 3
-        upper[6] = -prm.beta_c * err * err
+        upper.append(-prm.beta_c * err * err)
 
         # Obstacle rows, eq. (18), one per obstacle at its lambda*-point.
-        m_obs = prm.num_obstacles
-        weights = np.zeros((m_obs, 4))
-        points = np.empty((m_obs, 2))
-        h_obs = np.empty(m_obs)
         gamma, kappa = prm.gamma, prm.barrier_linear_gain
-        row = self.row_obstacles.start
-        for m, (ox, oy, radius) in enumerate(self._obstacles):
-            best = (math.inf, 0, 0.0, 0.0, 0.0)
-            for r, (i, j) in enumerate(_EDGE_PAIRS):
-                # segment p_i + t (p_j - p_i); (ex, ey) = p_i - p_j
-                ax, ay = ox - xs[i], oy - ys[i]
-                t = -(ax * ex[r] + ay * ey[r]) / (ln[r] * ln[r])
-                t = 0.0 if t < 0.0 else (min(t, 1.0))
-                px, py = xs[i] - t * ex[r], ys[i] - t * ey[r]
-                dist2 = (px - ox) ** 2 + (py - oy) ** 2
-                if dist2 < best[0]:
-                    best = (dist2, r, t, px, py)
-            dist2, r, t, px, py = best
-            i, j = _EDGE_PAIRS[r]
-            weights[m, i] = 1.0 - t
-            weights[m, j] += t
-            points[m] = px, py
-            dist = math.sqrt(dist2)
+        lam: list[float] = []  # per obstacle: 4 weights, the point (2), h
+        for ox, oy, radius in self._obstacles:
+            best, best_r, best_t, best_x, best_y = math.inf, 0, 0.0, x1, y1  # (NaN input)
+            for r, (xi, yi, ex, ey, n2) in enumerate(edges):
+                # segment p_i - t (p_i - p_j), t in [0, 1]
+                t = ((ox - xi) * ex + (oy - yi) * ey) / -n2
+                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                px, py = xi - t * ex, yi - t * ey
+                dist2 = (px - ox) * (px - ox) + (py - oy) * (py - oy)
+                if dist2 < best:
+                    best, best_r, best_t, best_x, best_y = dist2, r, t, px, py
+            w = [0.0, 0.0, 0.0, 0.0]
+            i, j = _EDGE_PAIRS[best_r]
+            w[i] = 1.0 - best_t
+            w[j] += best_t
+            dist = sqrt(best)
             h = dist - radius
-            h_obs[m] = h
+            lam += w
+            lam += (best_x, best_y, h)
             # Divided by |p_lambda*,o| > 0: the same half-space, better scaled.
-            nx, ny = (px - ox) / dist, (py - oy) / dist
-            for k in range(4):
-                w = weights[m, k]
-                vals += (-w * nx, -w * ny)
-            upper[row + m] = gamma * h ** 3 + kappa * h
+            nx, ny = (best_x - ox) / dist, (best_y - oy) / dist
+            vals += (-w[0] * nx, -w[0] * ny, -w[1] * nx, -w[1] * ny,
+                     -w[2] * nx, -w[2] * ny, -w[3] * nx, -w[3] * ny)
+            # The weights sum to 1, so |A_r|_1 = |nx| + |ny|.
+            upper.append(min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0))
 
         # Per-vehicle footprint barriers (safety extension).
         if self._vehicle_rows:
-            row = self.row_vehicles.start
-            for m, (ox, oy, clear) in enumerate(self._vehicle_obstacles):
+            for ox, oy, clear in self._vehicle_obstacles:
                 for k in range(4):
                     dx, dy = xs[k] - ox, ys[k] - oy
-                    dist = math.sqrt(dx * dx + dy * dy)
-                    vals += (-dx / dist, -dy / dist)
+                    dist = sqrt(dx * dx + dy * dy)
+                    nx, ny = dx / dist, dy / dist
+                    vals += (-nx, -ny)
                     h = dist - clear
-                    upper[row + 4 * m + k] = gamma * h ** 3 + kappa * h
+                    upper.append(min(gamma * h ** 3 + kappa * h,
+                                     (abs(nx) + abs(ny)) * u_max + 1.0))
 
-        self._A[self._fill_r, self._fill_c] = vals
         # A row without a slack cannot exceed |A_r|_1 u_max inside the box, so
-        # capping its bound there leaves the feasible set unchanged; it keeps
-        # far-away barriers (gamma h^3 ~ 1e3) from inflating OSQP's relative
-        # tolerance for the rows that matter.
-        capped = self._capped_rows
-        cap = np.abs(self._A[capped, :8]).sum(axis=1) * prm.u_max + 1.0
-        np.minimum(upper[capped], cap, out=cap)
-        upper[capped] = cap
-        return QpResult(
-            u=np.zeros((4, 2)), slack=np.zeros(2), status="unsolved", fallback=False,
-            iterations=0, lambda_weights=weights, lambda_points=points,
-            h_obstacle=h_obs, h_shape=h_s,
-        )
+        # capping its bound there (the min() above) leaves the feasible set
+        # unchanged; it keeps far-away barriers (gamma h^3 ~ 1e3) from
+        # inflating OSQP's relative tolerance for the rows that matter.
+        self._A_flat[self._fill_flat] = vals
+        self._upper[: self._num_state_rows] = upper
+        if rhs != self._edge_rhs:
+            self._edge_rhs = rhs
+            self._lower[self.row_edges] = rhs
+            self._lower_changed = True
+        return np.array(lam).reshape(prm.num_obstacles, 7), h_s
 
     # ------------------------------------------------------------- solve
 
     def solve(self, p: np.ndarray) -> QpResult:
         """Solve eq. (19) at positions p (4, 2) [m].
 
-        A solution is accepted only when OSQP reports ``solved`` and it is
-        finite. Otherwise the documented fallback u = 0 is returned (hover:
+        A solution is accepted only when it is certified (see
+        :meth:`_certified`): OSQP reports ``solved`` and it meets every row
+        to FEASIBILITY_TOL, or an active-set step finishes OSQP's iterate.
+        Otherwise OSQP is re-run at REFINE_EPS, then re-set-up on this state;
+        if that fails too, the documented fallback u = 0 is returned (hover:
         Theorem 4's always-feasible input), ``fallback`` is set and
         :attr:`failures` is incremented.
         """
-        result = self._assemble(p)
+        block, h_s = self._assemble(p)
+        self.solves += 1
         if self._solver is None:
             self._setup()
-        else:
-            self._solver.update(Ax=self._A[self._nz_rows, self._nz_cols], l=self._lower,
-                                u=self._upper)
-        self.solves += 1
-        solution = self._solver.solve(raise_error=False)
-        iterations = int(solution.info.iter)
+        elif not self._solver.update(self._A_flat.take(self._nz_flat),
+                                     self._lower if self._lower_changed else None,
+                                     self._upper):
+            # Bounds OSQP cannot take (NaN in p): nothing to solve.
+            self._lower_changed = True  # resend both bound vectors next time
+            self.failures += 1
+            return QpResult(u=np.zeros((4, 2)), slack=np.zeros(2),
+                            status="update rejected (not certified)", fallback=True,
+                            iterations=0, lambda_weights=block[:, :4],
+                            lambda_points=block[:, 4:6], h_obstacle=block[:, 6], h_shape=h_s)
+        self._lower_changed = False
+        solution = self._solver.solve()
+        iterations = solution.iterations
         x = self._certified(solution)
         if x is None:
             # Recovery 1: tighter tolerance, warm-started.
             self.refinements += 1
-            self._solver.update_settings(eps_abs=REFINE_EPS, eps_rel=REFINE_EPS)
-            solution = self._solver.solve(raise_error=False)
-            self._solver.update_settings(eps_abs=OSQP_SETTINGS["eps_abs"],
-                                         eps_rel=OSQP_SETTINGS["eps_rel"])
-            iterations += int(solution.info.iter)
+            solution = self._solver.solve(eps=REFINE_EPS)
+            iterations += solution.iterations
             x = self._certified(solution)
         if x is None:
             # Recovery 2: a fresh OSQP instance on this state (new scaling, cold start).
             self.resetups += 1
             self._setup()
-            solution = self._solver.solve(raise_error=False)
-            iterations += int(solution.info.iter)
+            solution = self._solver.solve()
+            iterations += solution.iterations
             x = self._certified(solution)
-        result.status = solution.info.status
-        result.iterations = iterations
+        status = solution.status
         if x is not None:
-            result.u = x[:8].reshape(4, 2).copy()
-            result.slack = x[8:10].copy()
+            u, slack, fallback = x[:8].reshape(4, 2), x[8:10], False
         else:
-            result.status = f"{solution.info.status} (not certified)"
-            result.fallback = True
+            u, slack, fallback = np.zeros((4, 2)), np.zeros(2), True
+            status = f"{status} (not certified)"
             self.failures += 1
-        return result
+        return QpResult(u=u, slack=slack, status=status, fallback=fallback,
+                        iterations=iterations, lambda_weights=block[:, :4],
+                        lambda_points=block[:, 4:6], h_obstacle=block[:, 6], h_shape=h_s)
 
     def _setup(self) -> None:
-        """Create the OSQP instance on the first state's data, so that its
+        """Create the OSQP instance on the current state's data, so that its
         Ruiz equilibration sees real magnitudes; the pattern is fixed."""
-        A0 = sp.csc_matrix((self._A[self._nz_rows, self._nz_cols], (self._nz_rows, self._nz_cols)),
-                           shape=(self.num_rows, 10))
+        ax = self._A_flat.take(self._nz_flat)
+        A0 = sp.csc_matrix((ax, (self._nz_rows, self._nz_cols)), shape=(self.num_rows, 10))
         A0.sort_indices()
         if A0.nnz != self._nz_rows.size:
             raise RuntimeError("OSQP pattern lost an explicit zero")
-        self._solver = osqp.OSQP()
-        self._solver.setup(self._P, np.zeros(10), A0, self._lower, self._upper, **OSQP_SETTINGS)
+        self._solver = OsqpSession(self._P, A0, self._lower, self._upper, OSQP_SETTINGS,
+                                   use_public_api=self._use_public_api)
+        self._lower_changed = False
 
     def _violation(self, x: np.ndarray) -> float:
         """Largest amount by which A x leaves [lower, upper]."""
@@ -451,28 +476,35 @@ class CbfQp:
         np.maximum(over, self._lower - ax, out=over)
         return float(over.max())
 
-    def _certified(self, solution: object) -> np.ndarray | None:
+    def _certified(self, solution: _OsqpSolution) -> np.ndarray | None:
         """A feasible, optimal point from this OSQP result, or None.
 
         OSQP's iterate is taken when OSQP reports ``solved`` and it meets
-        every row to FEASIBILITY_TOL (the common case). Otherwise OSQP's
-        active set, guessed from its dual and then from its primal iterate,
-        seeds :meth:`_active_set`, which returns only KKT points.
+        every row to FEASIBILITY_TOL (the common case; a non-finite iterate
+        fails that test too). Otherwise OSQP's active set, guessed from its
+        dual and then from its primal iterate, seeds :meth:`_active_set`,
+        which returns only KKT points.
         """
-        info = solution.info  # type: ignore[attr-defined]
-        x, y = solution.x, solution.y  # type: ignore[attr-defined]
-        if info.status_val not in _USABLE_STATUS:
+        status, x = solution.status_val, solution.x
+        if status not in USABLE_STATUS:
             return None
+        if status == SOLVED and self._violation(x) <= FEASIBILITY_TOL:
+            self._previous_active = solution.y  # the next step's first guess, if needed
+            return x
+        y = solution.y
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             return None
-        if info.status_val == osqp.SolverStatus.OSQP_SOLVED and self._violation(x) <= FEASIBILITY_TOL:
-            return x
+        previous = self._previous_active
+        if isinstance(previous, np.ndarray):
+            previous = self._active_from_dual(previous)
+        guesses = ([previous] if previous is not None else []) + [
+            self._active_from_dual(y), self._active_from_primal(x)]
         try:
-            for upper_active, active in (self._active_from_dual(y),
-                                         self._active_from_primal(x)):
+            for upper_active, active in guesses:
                 refined = self._active_set(upper_active, active)
                 if refined is not None:
-                    return refined
+                    x, self._previous_active = refined[0], refined[1:]
+                    return x
             return self._primal_active_set()
         except np.linalg.LinAlgError:  # numerically singular working set: not certified
             return None
@@ -545,7 +577,8 @@ class CbfQp:
                 at_upper[blocking] = blocking_upper
         return None
 
-    def _active_set(self, upper_active: np.ndarray, active: np.ndarray) -> np.ndarray | None:
+    def _active_set(self, upper_active: np.ndarray, active: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """Primal-dual active-set iterations from a guessed active set.
 
         Each iteration solves min 1/2 x^T P x on the active rows held at
@@ -553,7 +586,8 @@ class CbfQp:
         for a rank-deficient set), multipliers mu = -nu. A row with a wrong-
         signed multiplier is released; else the most violated inactive row is
         added; else x is a KKT point of this strictly convex QP, hence its
-        unique optimum, and is returned. None after ACTIVE_SET_ITERATIONS.
+        unique optimum, and is returned with the final (upper-active, active)
+        masks. None after ACTIVE_SET_ITERATIONS.
         """
         upper_active, active = upper_active.copy(), active.copy()
         sign = np.empty(self.num_rows)
@@ -578,7 +612,9 @@ class CbfQp:
             row_over, row_under = int(np.argmax(over)), int(np.argmax(under))
             if max(over[row_over], under[row_under]) <= FEASIBILITY_TOL:
                 # The active rows hold by construction; verify all rows anyway.
-                return x if self._violation(x) <= FEASIBILITY_TOL else None
+                if self._violation(x) > FEASIBILITY_TOL:
+                    return None
+                return x, upper_active, active
             if over[row_over] >= under[row_under]:
                 active[row_over] = upper_active[row_over] = True
             else:

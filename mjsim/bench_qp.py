@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from controllers.cbf_qp import OSQP_SETTINGS, CbfQp, QpParams
+from controllers.cbf_qp import EDGE_RHS_FLUSH, OSQP_SETTINGS, CbfQp, QpParams
 
 CVXPY_MAX_ITER = 4000
 """OSQP's default iteration cap, used on the cvxpy side."""
@@ -35,16 +35,12 @@ from mjsim.scenario import Scenario
 CVXPY_STRIDE = 10
 """Default: cvxpy is timed on every CVXPY_STRIDE-th state (it is the slow side)."""
 
-EDGE_RHS_FLUSH = 1e-12
-"""Edge right-hand sides below this are set to 0 in the cvxpy model [m/s].
-
-Work-around for cvxpy/cvxpy#2235: when only OSQP's ``u`` changes, cvxpy
-updates ``u`` alone, OSQP compares it with its *scaled* ``l`` and rejects
-the whole update when an unchanged, non-zero equality bound disagrees
-after scaling; OSQP then re-solves the previous state and cvxpy reports
-"optimal". The edge rows' -k (|p_ij| - d) is round-off (~1e-16) after the
-runner's projection, so it is often unchanged and non-zero. Flushing it
-changes each row by < 1e-12, far below the 1e-7 solver tolerance."""
+# Edge right-hand sides below EDGE_RHS_FLUSH are set to 0 in the cvxpy model
+# too (as CbfQp does). Here it is also a work-around for cvxpy/cvxpy#2235:
+# when only OSQP's ``u`` changes, cvxpy updates ``u`` alone, OSQP compares it
+# with its *scaled* ``l`` and rejects the whole update when an unchanged,
+# non-zero equality bound disagrees after scaling; OSQP then re-solves the
+# previous state and cvxpy reports "optimal".
 
 FEASIBILITY_TOL = 1e-6
 """A cvxpy answer violating a row of eq. (19) by more is counted as infeasible."""

@@ -8,13 +8,13 @@ differentiated numerically along p_dot = u; the rows' u-parts must match.
 from __future__ import annotations
 
 from dataclasses import replace
-from types import SimpleNamespace
 
 import numpy as np
 import osqp
 import pytest
 
-from controllers.cbf_qp import CbfQp, QpParams
+from controllers.cbf_qp import EDGE_RHS_FLUSH, CbfQp, QpParams
+from controllers.osqp_session import OsqpSession, OsqpSolution
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
 from mjsim.guidance import qp_params
 from mjsim.runlog import RunLog
@@ -206,7 +206,7 @@ def test_row_bounds_and_slack_columns(params: QpParams, safety_params: QpParams)
             # Edges: equality, rhs -k (|p_ij| - d).
             for r, (i, j) in enumerate(EDGES.tolist()):
                 rhs = -prm.edge_stabilization * (norm(p[i] - p[j]) - prm.edge_length)
-                assert lo[r] == up[r] == pytest.approx(rhs, rel=rtol, abs=1e-15)
+                assert lo[r] == up[r] == pytest.approx(rhs, rel=rtol, abs=EDGE_RHS_FLUSH)
             # Rows without a slack may have their bound capped at the largest value
             # A_r u can take inside the box (|A_r|_1 u_max, + 1): same feasible set.
             box_cap = np.abs(A[:, :8]).sum(axis=1) * prm.u_max + 1.0
@@ -364,9 +364,8 @@ def test_theorem4_zero_input_is_feasible(paper_log: RunLog, params: QpParams,
 
 
 def fake_solution(status_val: osqp.SolverStatus, status: str, x: np.ndarray,
-                  y: np.ndarray) -> SimpleNamespace:
-    return SimpleNamespace(x=x, y=y, info=SimpleNamespace(status_val=status_val,
-                                                          status=status, iter=25))
+                  y: np.ndarray) -> OsqpSolution:
+    return OsqpSolution(int(status_val), status, 25, x, y)
 
 
 @pytest.mark.parametrize("status_val, status, x", [
@@ -380,8 +379,8 @@ def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params
     qp.solve(PAPER_SQUARE)  # a real solve first: OSQP is set up and warm
     before = (qp.failures, qp.refinements, qp.resetups, qp.solves)
     y = np.zeros(qp.num_rows)
-    monkeypatch.setattr(osqp.OSQP, "solve",
-                        lambda self, raise_error=None: fake_solution(status_val, status, x, y))
+    monkeypatch.setattr(OsqpSession, "solve",
+                        lambda self, eps=None: fake_solution(status_val, status, x, y))
     result = qp.solve(PAPER_SQUARE)
     assert result.fallback
     np.testing.assert_array_equal(result.u, 0.0)
@@ -402,7 +401,7 @@ def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.
     qp = CbfQp(params)
     qp.solve(PAPER_SQUARE)
     garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
-    monkeypatch.setattr(osqp.OSQP, "solve", lambda self, raise_error=None: fake_solution(
+    monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None: fake_solution(
         osqp.SolverStatus.OSQP_SOLVED, "solved", garbage, np.zeros(qp.num_rows)))
     result = qp.solve(PAPER_SQUARE)
     if result.fallback:
@@ -416,17 +415,17 @@ def test_refinement_recovers_a_single_failed_solve(monkeypatch: pytest.MonkeyPat
                                                    params: QpParams) -> None:
     qp = CbfQp(params)
     qp.solve(PAPER_SQUARE)
-    real_solve = osqp.OSQP.solve
+    real_solve = OsqpSession.solve
     calls = {"n": 0}
 
-    def fail_once(self, raise_error=None):
+    def fail_once(self, eps=None):
         calls["n"] += 1
         if calls["n"] == 1:
             return fake_solution(osqp.SolverStatus.OSQP_MAX_ITER_REACHED, "maximum iterations "
                                  "reached", np.full(10, np.nan), np.zeros(qp.num_rows))
-        return real_solve(self, raise_error=raise_error)
+        return real_solve(self, eps=eps)
 
-    monkeypatch.setattr(osqp.OSQP, "solve", fail_once)
+    monkeypatch.setattr(OsqpSession, "solve", fail_once)
     result = qp.solve(PAPER_SQUARE)
     assert not result.fallback and qp.failures == 0 and qp.refinements == 1
     assert violation(qp, PAPER_SQUARE, result.u, result.slack) <= FEAS_TOL
@@ -457,3 +456,39 @@ def test_bench_cvxpy_formulation_matches(which: str, paper_log: RunLog, params: 
         # OSQP's stopping test allows eps_abs + eps_rel |A x| ~ 1e-7 (1 + 1e2) on the
         # CLF rows far from the target; cvxpy does not polish, so 2e-5 here.
         assert violation(qp, p, theirs.u, theirs.slack) <= 2e-5
+
+
+# ---------------------------------------------------------------- the lean OSQP path
+
+
+@pytest.mark.parametrize("which", ["plain", "safety"])
+def test_lean_osqp_path_matches_public_api(which: str, paper_log: RunLog, params: QpParams,
+                                           safety_params: QpParams) -> None:
+    """OsqpSession's compiled-object calls are the public API's minus bookkeeping: the
+    same states give bit-identical iterates and iteration counts through either path."""
+    prm = params if which == "plain" else safety_params
+    states = paper_log.p[::25] if which == "plain" else safe_states(
+        np.random.default_rng(11), prm, 60)
+    lean, public = CbfQp(prm), CbfQp(prm, use_public_api=True)
+    for p in states:
+        a, b = lean.solve(p), public.solve(p)
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.slack, b.slack)
+        assert (a.iterations, a.status) == (b.iterations, b.status)
+    assert lean._solver is not None and not lean._solver.uses_public_api
+    assert public._solver is not None and public._solver.uses_public_api
+
+
+def test_rejected_update_falls_back_and_recovers(params: QpParams) -> None:
+    """A state OSQP cannot take (NaN) is a counted fallback, not a re-solve of the previous
+    problem (the public update would print OSQP's error and keep the old data)."""
+    qp = CbfQp(params)
+    good = qp.solve(PAPER_SQUARE)
+    bad = PAPER_SQUARE.copy()
+    bad[0, 0] = np.nan
+    result = qp.solve(bad)
+    assert result.fallback and qp.failures == 1 and "not certified" in result.status
+    np.testing.assert_array_equal(result.u, 0.0)
+    again = qp.solve(PAPER_SQUARE)
+    assert not again.fallback
+    np.testing.assert_allclose(again.u, good.u, atol=1e-6)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -18,6 +17,7 @@ from hypothesis import HealthCheck, Phase, assume, example, given, settings
 from hypothesis import strategies as st
 
 from controllers.cbf_qp import CbfQp
+from controllers.osqp_session import OsqpSession, OsqpSolution
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
 from mjsim.runlog import RunLog
@@ -159,11 +159,10 @@ class FlakyQp(CbfQp):
         step, self.step = self.step, self.step + 1
         if step not in self.fail_steps:
             return super().solve(p)
-        failed = SimpleNamespace(x=np.zeros(10), y=np.zeros(self.num_rows), info=SimpleNamespace(
-            status_val=osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, status="primal infeasible",
-            iter=1))
+        failed = OsqpSolution(int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE), "primal infeasible",
+                              1, np.zeros(10), np.zeros(self.num_rows))
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(osqp.OSQP, "solve", lambda self, raise_error=None: failed)
+            mp.setattr(OsqpSession, "solve", lambda self, eps=None: failed)
             return super().solve(p)
 
 
