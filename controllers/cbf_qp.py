@@ -63,6 +63,12 @@ FEASIBILITY_TOL = 1e-6
 REFINE_EPS = 1e-9
 """Tolerance of the second OSQP solve when the first one cannot be certified."""
 
+RECOVERY_MAX_ITER = 4000
+"""ADMM cap of the two recovery solves (OSQP's default). States with a
+degenerate active set (as many active rows as variables, e.g. box limits,
+vehicle and CLF rows at once) can defeat both the 200-iteration first solve
+and the active-set steps; the physics runs meet a few per 10^4 steps."""
+
 ACTIVE_TOL = 1e-7
 """|y| above which OSQP's dual marks a row active (the first active-set guess)."""
 
@@ -436,14 +442,14 @@ class CbfQp:
         if x is None:
             # Recovery 1: tighter tolerance, warm-started.
             self.refinements += 1
-            solution = self._solver.solve(eps=REFINE_EPS)
+            solution = self._solver.solve(eps=REFINE_EPS, max_iter=RECOVERY_MAX_ITER)
             iterations += solution.iterations
             x = self._certified(solution)
         if x is None:
             # Recovery 2: a fresh OSQP instance on this state (new scaling, cold start).
             self.resetups += 1
             self._setup()
-            solution = self._solver.solve()
+            solution = self._solver.solve(max_iter=RECOVERY_MAX_ITER)
             iterations += solution.iterations
             x = self._certified(solution)
         status = solution.status

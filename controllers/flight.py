@@ -413,6 +413,27 @@ class FastFlightKernel:
             self._a_blocks[:, v, :, v] = a[v]
         self._a = self._a_blocks.reshape(a.shape[1] * n, a.shape[2] * n)
 
+        # set_reference's map: inputs (v_x, v_y, z, a_x, a_y, 1) per vehicle ->
+        # the five constant-column entries it writes, and where they go in A.
+        k_v, k_a = m * gains.velocity_gain, m * gains.acceleration_feedforward
+        reference_map = np.zeros((n, 5, 6))
+        for v in range(n):
+            heading = np.array([[c[v], s[v]], [-s[v], c[v]]])  # R_z(-psi)
+            reference_map[v, 0:2, 0:2] = k_v * heading
+            reference_map[v, 0:2, 3:5] = k_a * heading
+            reference_map[v, 2:4] = self._cot_tilt * reference_map[v, 0:2]
+            reference_map[v, 4, 2] = m * gains.altitude_kp
+            reference_map[v, 4, 5] = m * GRAVITY
+        self._reference_map = reference_map
+        self._reference_inputs = np.zeros((n, 6))
+        self._reference_inputs[:, 5] = 1.0
+        rows = np.array([_FX, _FY, _GX, _GY, _FZ]) - e0
+        block_index = np.arange(self._a_blocks.size).reshape(self._a_blocks.shape)
+        self._reference_index = np.array([[block_index[r, v, _ONE, v] for r in rows]
+                                          for v in range(n)]).ravel()
+        self._a_flat = self._a.reshape(-1)
+        if not np.shares_memory(self._a_flat, self._a_blocks):
+            raise RuntimeError("FastFlightKernel: A must be a view of its blocks")
         feature, factor, table = _kernel_table(controller)
         t_max = controller.mixer.rotor_max_thrust
         self._feature_rows = np.array(feature)
@@ -445,22 +466,18 @@ class FastFlightKernel:
                 a chattering QP output is harmful; nothing passes one by default.
         """
         g = self._gains
-        m = self._mass
-        force_xy = (m * g.velocity_gain) * np.asarray(v_ref, dtype=float)
+        # The constant column of A, per vehicle: (f_x, f_y, cot f_x, cot f_y,
+        # f_z) in the heading frame, f_xy = R_z(-psi) m (k_v v_ref + k_a a_ref),
+        # f_z = m (k_pz z_ref + g); one product with the precomputed map.
+        inputs = self._reference_inputs
+        inputs[:, :2] = v_ref
+        inputs[:, 2] = z_ref
         if a_ref is not None and g.acceleration_feedforward:
-            force_xy = force_xy + (m * g.acceleration_feedforward) * np.asarray(a_ref, dtype=float)
-        c, s = self._cos_yaw, self._sin_yaw
-        fx = c * force_xy[:, 0] + s * force_xy[:, 1]
-        fy = c * force_xy[:, 1] - s * force_xy[:, 0]
-        v = np.arange(self.n_vehicles)
-        e0 = _E.start
-        blocks = self._a_blocks
-        blocks[_FX - e0, v, _ONE, v] = fx
-        blocks[_FY - e0, v, _ONE, v] = fy
-        blocks[_GX - e0, v, _ONE, v] = self._cot_tilt * fx
-        blocks[_GY - e0, v, _ONE, v] = self._cot_tilt * fy
-        blocks[_FZ - e0, v, _ONE, v] = m * (g.altitude_kp * np.asarray(z_ref, dtype=float)
-                                            + GRAVITY)
+            inputs[:, 3:5] = a_ref
+        else:
+            inputs[:, 3:5] = 0.0
+        self._a_flat[self._reference_index] = np.einsum("nij,nj->ni", self._reference_map,
+                                                        inputs).ravel()
         if not self._ready:
             self.thrusts_from_state = self._build_step()
             self._ready = True

@@ -91,10 +91,16 @@ class OsqpSession:
                 return False
         return not self._ext.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
 
-    def solve(self, eps: float | None = None) -> OsqpSolution:
-        """Solve warm-started; ``eps`` sets eps_abs = eps_rel for this solve only."""
+    def solve(self, eps: float | None = None, max_iter: int | None = None) -> OsqpSolution:
+        """Solve warm-started; ``eps`` (eps_abs = eps_rel) and ``max_iter``
+        override the settings for this solve only."""
+        override = {}
         if eps is not None:
-            self._public.update_settings(eps_abs=eps, eps_rel=eps)
+            override.update(eps_abs=eps, eps_rel=eps)
+        if max_iter is not None:
+            override.update(max_iter=max_iter)
+        if override:
+            self._public.update_settings(**override)
         try:
             if self._ext is None:
                 result = self._public.solve(raise_error=False)
@@ -107,6 +113,5 @@ class OsqpSession:
             return OsqpSolution(int(info.status_val), info.status, int(info.iter),
                                 solution.x, solution.y)
         finally:
-            if eps is not None:
-                self._public.update_settings(eps_abs=self._settings["eps_abs"],
-                                             eps_rel=self._settings["eps_rel"])
+            if override:
+                self._public.update_settings(**{key: self._settings[key] for key in override})

@@ -21,6 +21,7 @@ import numpy as np
 from controllers.cbf_qp import CbfQp
 from controllers.flight import FlightController, FlightGains
 from controllers.geometry import lambda_points_batch
+from controllers.velocity_integral import VelocityIntegral
 from controllers.vehicle import QuadrotorParams
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
 from mjsim.guidance import qp_params
@@ -47,6 +48,8 @@ class PhysicsOptions:
         with_safety: Apply the scenario's [safety] margins (False: eq. (19)
             exactly as printed, "paper-exact").
         record_state: Log qpos at the control rate (needed to re-render).
+        record_ctrl: Log data.ctrl at every physics step (``extra["ctrl"]``,
+            (steps, nu)), so that ``mjsim bench`` can replay the run open loop.
     """
 
     payload_mass: float | None = None
@@ -54,6 +57,7 @@ class PhysicsOptions:
     duration: float | None = None
     with_safety: bool = True
     record_state: bool = True
+    record_ctrl: bool = False
 
 
 class Plant:
@@ -70,7 +74,8 @@ class Plant:
         self.data = mujoco.MjData(self.model)
         ids: SceneIds = self.ids
         self.actuator_index = ids.actuators.ravel()
-        self._qvel_rows = ids.qvel_adr[:, None] + np.arange(6)
+        self._hardpoint_site_ids = [int(site) for site in ids.hardpoint_sites]
+        self._velocity_buffer = np.zeros(6)
         self.payload_mass = effective_payload_mass(payload_mass)
         mujoco.mj_forward(self.model, self.data)
 
@@ -87,16 +92,23 @@ class Plant:
         """(4, 3) [m]."""
         return self.data.site_xpos[self.ids.hardpoint_sites]
 
+    def refresh_kinematics(self) -> None:
+        """Positions and com-based velocities of the current qpos, qvel
+        (mj_step leaves those of the state before its integration)."""
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        mujoco.mj_comVel(self.model, self.data)
+
     def hardpoint_velocities(self) -> np.ndarray:
-        """World linear velocity of each hardpoint, (4, 3) [m/s]:
-        v_com + (R w_body) x (x_hardpoint - x_com), from the free joints."""
-        ids, data = self.ids, self.data
-        qvel = data.qvel[self._qvel_rows]  # (4, 6): linear world, angular body
-        rotation = data.xmat[ids.vehicle_bodies].reshape(4, 3, 3)
-        w = (rotation @ qvel[:, 3:, None])[..., 0]  # world angular velocity
-        r = data.site_xpos[ids.hardpoint_sites] - data.xipos[ids.vehicle_bodies]
-        wxr = w[:, [1, 2, 0]] * r[:, [2, 0, 1]] - w[:, [2, 0, 1]] * r[:, [1, 2, 0]]
-        return qvel[:, :3] + wxr
+        """World linear velocity of each hardpoint, (4, 3) [m/s], a fresh array
+        (MuJoCo's mj_objectVelocity on cvel; current after
+        :meth:`refresh_kinematics` or mj_forward)."""
+        out = np.empty((4, 3))
+        buffer, model, data = self._velocity_buffer, self.model, self.data
+        for k, site in enumerate(self._hardpoint_site_ids):
+            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, site, buffer, 0)
+            out[k] = buffer[3:]
+        return out
 
     def warnings(self) -> list[str]:
         """Names of the MuJoCo warnings raised so far (cheap when there are none)."""
@@ -146,6 +158,10 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     z_ref = np.full(4, scenario.formation.altitude + plant.params.hardpoint_offset)
     anchor = safety.anchor_bandwidth * period
     tracking = safety.tracking_gain
+    # Integral action on u - v (measured-state QP only; the reference
+    # realization has position feedback instead).
+    integral = VelocityIntegral(0.0 if use_reference else scenario.flight.velocity_integral_gain,
+                                scenario.flight.velocity_integral_limit, period)
 
     t = np.zeros(samples)
     p_log = np.zeros((samples, 4, 2))
@@ -160,6 +176,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     hard_log = np.zeros((samples, 4, 3))
     vel_log = np.zeros((samples, 4, 3))
     qpos_log = np.zeros((samples if options.record_state else 0, model.nq))
+    ctrl_log = np.zeros(((samples - 1) * substeps if options.record_ctrl else 0, model.nu))
+    record_ctrl = options.record_ctrl
+    step = 0
     saturated = 0
     contact_events = 0
     touching: set[tuple[int, int]] = set()
@@ -181,15 +200,18 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     start = time.perf_counter()
     n = samples
     for k in range(samples):
-        # mj_step leaves the positions of the state before its integration;
-        # bring them up to the current qpos before anything reads them.
-        mujoco.mj_kinematics(model, data)
+        # mj_step leaves positions and com velocities of the state before its
+        # integration; bring them up to the current qpos, qvel before anything
+        # reads them.
+        plant.refresh_kinematics()
         hard = plant.hardpoints().copy()
         measured = hard[:, :2]
+        velocity = plant.hardpoint_velocities()
         if use_reference and k > 0:
             # Kinematic model p_dot = u for the reference, pulled toward the plant.
             reference = project_edges(reference + u * period + anchor * (measured - reference), d,
                                       iterations=1)
+        u_held = u
         result = qp.solve(reference if use_reference else measured.copy())
         u = result.u
         if use_reference:
@@ -201,12 +223,13 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             feedforward = (history[-1] - history[0]) / (window * period) if window else u
             v_cmd = feedforward + tracking * (reference - measured)
         else:
-            v_cmd = u
+            # u was held over the period that just ended: integrate its error.
+            v_cmd = result.u + integral.update(u_held, velocity[:, :2]) if k > 0 else result.u
 
         t[k] = data.time
         p_log[k], u_log[k], cmd_log[k], ref_log[k], hard_log[k] = (
             measured, u, v_cmd, reference if use_reference else measured, hard)
-        vel_log[k] = plant.hardpoint_velocities()
+        vel_log[k] = velocity
         slack[k] = result.slack
         if options.record_state:
             qpos_log[k] = qpos
@@ -221,6 +244,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             thrusts, clipped = kernel.thrusts_from_state(qpos[qpos_rows].T, qvel[qvel_rows].T)
             rotor_ctrl[:] = thrusts
             saturated += clipped
+            if record_ctrl:
+                ctrl_log[step] = data.ctrl
+                step += 1
             mujoco.mj_step(model, data)
             if data.ncon:
                 contact_events += _new_contacts(data, obstacle_geoms, moving_geoms, touching)
@@ -262,6 +288,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     }
     if options.record_state:
         extra["qpos"] = qpos_log[:n]
+    if record_ctrl:
+        extra["ctrl"] = ctrl_log[:step]
+        extra["final_qpos"] = qpos.copy()
     return RunLog(
         mode="physics", t=t[:n], p=p_log[:n], u=u_log[:n], h_obstacle=h_obs[:n],
         h_shape=h_shape[:n], lambda_point=lam[:n], slack=slack[:n], qp_fallback=fallback[:n],

@@ -142,7 +142,7 @@ class Safety:
 
     obstacle_margin: float = 0.10
     vehicle_radius: float = 0.08
-    guidance_input: str = "reference"
+    guidance_input: str = "measured"
     anchor_bandwidth: float = 0.0
     tracking_gain: float = 4.0
     barrier_linear_gain: float = 2.0
@@ -166,6 +166,9 @@ class Flight:
         attitude_kp: [1/s^2]; attitude_kd: [1/s] (scaled by the inertia).
         yaw_kp: [1/s^2]; yaw_kd: [1/s].
         max_tilt: Largest commanded tilt [rad].
+        velocity_integral_gain: k_I of the integral action on u - v at the
+            control rate [1/s]; 0 disables (controllers/velocity_integral.py).
+        velocity_integral_limit: Clamp of that integral, per component [m/s].
     """
 
     compensation: str = "feedforward"
@@ -177,6 +180,8 @@ class Flight:
     yaw_kp: float = 25.0
     yaw_kd: float = 10.0
     max_tilt: float = 0.6
+    velocity_integral_gain: float = 2.0
+    velocity_integral_limit: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -514,6 +519,8 @@ def validate(s: Scenario) -> None:
                  "yaw_kp", "yaw_kd", "max_tilt"):
         _check(getattr(f, name) > 0, f"flight.{name}", "must be positive", getattr(f, name))
     _check(f.max_tilt < math.pi / 2, "flight.max_tilt", "must be < pi/2 rad", f.max_tilt)
+    for name in ("velocity_integral_gain", "velocity_integral_limit"):
+        _check(getattr(f, name) >= 0, f"flight.{name}", "must be >= 0", getattr(f, name))
 
     sim = s.sim
     for name in ("duration", "timestep", "deadlock_time", "deadlock_speed"):

@@ -380,7 +380,7 @@ def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params
     before = (qp.failures, qp.refinements, qp.resetups, qp.solves)
     y = np.zeros(qp.num_rows)
     monkeypatch.setattr(OsqpSession, "solve",
-                        lambda self, eps=None: fake_solution(status_val, status, x, y))
+                        lambda self, eps=None, max_iter=None: fake_solution(status_val, status, x, y))
     result = qp.solve(PAPER_SQUARE)
     assert result.fallback
     np.testing.assert_array_equal(result.u, 0.0)
@@ -401,7 +401,7 @@ def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.
     qp = CbfQp(params)
     qp.solve(PAPER_SQUARE)
     garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
-    monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None: fake_solution(
+    monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: fake_solution(
         osqp.SolverStatus.OSQP_SOLVED, "solved", garbage, np.zeros(qp.num_rows)))
     result = qp.solve(PAPER_SQUARE)
     if result.fallback:
@@ -418,12 +418,12 @@ def test_refinement_recovers_a_single_failed_solve(monkeypatch: pytest.MonkeyPat
     real_solve = OsqpSession.solve
     calls = {"n": 0}
 
-    def fail_once(self, eps=None):
+    def fail_once(self, eps=None, max_iter=None):
         calls["n"] += 1
         if calls["n"] == 1:
             return fake_solution(osqp.SolverStatus.OSQP_MAX_ITER_REACHED, "maximum iterations "
                                  "reached", np.full(10, np.nan), np.zeros(qp.num_rows))
-        return real_solve(self, eps=eps)
+        return real_solve(self, eps=eps, max_iter=max_iter)
 
     monkeypatch.setattr(OsqpSession, "solve", fail_once)
     result = qp.solve(PAPER_SQUARE)

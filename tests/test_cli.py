@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from controllers.cbf_qp import CbfQp
+from controllers.osqp_session import OsqpSolution
 from mjsim.cli import EXIT_INPUT, EXIT_STUCK, EXIT_UNSAFE, main
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
@@ -107,24 +108,19 @@ def test_bad_input_in_a_real_process_prints_no_traceback(tmp_path: Path) -> None
 
 
 class _FailingSolver:
-    """Stands in for OSQP and never converges: what a broken solve looks like."""
+    """Stands in for the OSQP session and never converges: what a broken solve looks like."""
 
     def __init__(self, real) -> None:
         self.real = real
 
-    def update(self, **kwargs) -> None:
-        self.real.update(**kwargs)
+    def update(self, ax, lower, upper) -> bool:
+        return self.real.update(ax, lower, upper)
 
-    def update_settings(self, **kwargs) -> None:
-        self.real.update_settings(**kwargs)
-
-    def solve(self, raise_error: bool = False):
-        result = self.real.solve(raise_error=False)
-        result.info.status_val = 7  # OSQP_MAX_ITER_REACHED
-        result.info.status = "maximum iterations reached"
-        result.x[:] = np.nan
-        result.y[:] = np.nan
-        return result
+    def solve(self, eps=None, max_iter=None) -> OsqpSolution:
+        result = self.real.solve(eps=eps, max_iter=max_iter)
+        return OsqpSolution(7, "maximum iterations reached",  # OSQP_MAX_ITER_REACHED
+                            result.iterations, np.full_like(result.x, np.nan),
+                            np.full_like(result.y, np.nan))
 
 
 def test_injected_solver_failure_is_counted_logged_and_falls_back(tmp_path: Path) -> None:

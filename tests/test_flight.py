@@ -679,3 +679,46 @@ def test_fast_kernel_flies_like_compute():
         body.state[10:] = [3.0, -2.0, 1.0]
         logs.append(fly(controller(), body, direction, 1.0, fast=fast))
     np.testing.assert_allclose(logs[1], logs[0], rtol=0, atol=1e-11)
+
+
+# ---------------------------------------------------------------- velocity integral
+
+
+def test_velocity_integral_ramps_and_clamps_analytically() -> None:
+    from controllers.velocity_integral import VelocityIntegral
+
+    gain, limit, period = 2.0, 0.5, 0.01
+    integral = VelocityIntegral(gain, limit, period)
+    u = np.array([[0.3, -0.2], [0.0, 0.0], [1.0, 1.0], [-1.0, 0.5]])
+    v = np.zeros((4, 2))
+    for k in range(1, 11):
+        z = integral.update(u, v)
+        np.testing.assert_allclose(z, np.clip(k * gain * period * u, -limit, limit), rtol=1e-12)
+    for _ in range(1000):  # anti-windup: never beyond the clamp, and back at once
+        z = integral.update(u, v)
+    np.testing.assert_allclose(np.abs(z), np.where(u != 0, limit, 0.0))
+    z = integral.update(u, u + 1.0)  # error -1 everywhere
+    np.testing.assert_allclose(z, np.clip(np.sign(u) * limit - gain * period, -limit, limit))
+    off = VelocityIntegral(0.0, limit, period)
+    np.testing.assert_array_equal(off.update(u, v), 0.0)
+    with pytest.raises(ValueError, match="gain"):
+        VelocityIntegral(-1.0, limit, period)
+
+
+def test_velocity_integral_removes_a_steady_force_offset() -> None:
+    """A proportional velocity loop with a steady force F settles at v = u_ref - F / (m k_v)
+    (the measured-mode deadlock's mechanism); with the integral, v -> u_ref and
+    z -> F / (m k_v), the analytic offset."""
+    from controllers.velocity_integral import VelocityIntegral
+
+    m, k_v, force = 1.25, 12.0, 2.8  # kg, 1/s, N (the 2-4 tendon at the deadlock)
+    period, dt = 0.01, 0.001
+    u_ref = np.tile([0.1, 0.0], (4, 1))
+    integral = VelocityIntegral(2.0, 0.5, period)
+    v, z = np.zeros((4, 2)), np.zeros((4, 2))
+    for _ in range(3000):  # 30 s
+        for _ in range(10):  # m v_dot = m k_v (u + z - v) - F, explicit Euler at 1 ms
+            v = v + dt * (k_v * (u_ref + z - v) - np.array([force, 0.0]) / m)
+        z = integral.update(u_ref, v)
+    np.testing.assert_allclose(z[:, 0], force / (m * k_v), rtol=1e-6)
+    np.testing.assert_allclose(v, u_ref, atol=1e-6)

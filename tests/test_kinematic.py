@@ -162,7 +162,7 @@ class FlakyQp(CbfQp):
         failed = OsqpSolution(int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE), "primal infeasible",
                               1, np.zeros(10), np.zeros(self.num_rows))
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(OsqpSession, "solve", lambda self, eps=None: failed)
+            mp.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: failed)
             return super().solve(p)
 
 

@@ -197,20 +197,37 @@ def test_paper_full_run_meets_every_invariant() -> None:
     assert metrics["final_standoff_error_m"] <= 0.1
 
 
-def test_hardpoint_velocity_matches_mujoco_object_velocity() -> None:
-    """The vectorized v_com + w x r against MuJoCo's own mj_objectVelocity."""
+def test_hardpoint_velocity_matches_rigid_body_formula_and_finite_differences() -> None:
+    """Plant.hardpoint_velocities (mj_objectVelocity on cvel) against v_com + (R w_body) x r
+    from the free joints, and against a central difference of the site positions along
+    qvel, after steps (so that refresh_kinematics' role is exercised)."""
     from mjsim.physics import Plant
 
     scenario = load_scenario()
     plant = Plant(scenario, scenario.payload.mass)
+    model, data, ids = plant.model, plant.data, plant.ids
     rng = np.random.default_rng(3)
     for k in range(4):  # spin and move every vehicle
-        plant.data.qvel[plant.ids.qvel_adr[k]:plant.ids.qvel_adr[k] + 6] = rng.normal(size=6)
-    mujoco.mj_forward(plant.model, plant.data)
-    expected = np.zeros((4, 3))
-    buffer = np.zeros(6)
-    for k, site in enumerate(plant.ids.hardpoint_sites):
-        mujoco.mj_objectVelocity(plant.model, plant.data, mujoco.mjtObj.mjOBJ_SITE, int(site),
-                                 buffer, 0)
-        expected[k] = buffer[3:]
-    np.testing.assert_allclose(plant.hardpoint_velocities(), expected, atol=1e-12)
+        data.qvel[ids.qvel_adr[k]:ids.qvel_adr[k] + 6] = rng.normal(size=6)
+    for _ in range(3):
+        mujoco.mj_step(model, data)
+    plant.refresh_kinematics()
+    measured = plant.hardpoint_velocities()
+
+    formula = np.zeros((4, 3))
+    for k in range(4):
+        v = data.qvel[ids.qvel_adr[k]:ids.qvel_adr[k] + 6]
+        rotation = data.xmat[ids.vehicle_bodies[k]].reshape(3, 3)
+        r = data.site_xpos[ids.hardpoint_sites[k]] - data.xipos[ids.vehicle_bodies[k]]
+        formula[k] = v[:3] + np.cross(rotation @ v[3:], r)
+    np.testing.assert_allclose(measured, formula, atol=1e-12)
+
+    h = 1e-6  # [s]
+    positions = []
+    for sign in (1.0, -1.0):
+        probe = mujoco.MjData(model)
+        probe.qpos[:] = data.qpos
+        mujoco.mj_integratePos(model, probe.qpos, data.qvel, sign * h)
+        mujoco.mj_kinematics(model, probe)
+        positions.append(probe.site_xpos[ids.hardpoint_sites].copy())
+    np.testing.assert_allclose(measured, (positions[0] - positions[1]) / (2 * h), atol=1e-7)
