@@ -520,6 +520,9 @@ class FastFlightKernel:
                                ) -> tuple[np.ndarray, int]:
             qpos_t[...] = qpos_rows.T
             qvel_t[...] = qvel_rows.T
+            return thrusts_from_work()
+
+        def thrusts_from_work() -> tuple[np.ndarray, int]:
             gemv(state, e_out)
             maximum(fz, lift, out=fz)
             hypot(gx, gy, out=hc)
@@ -541,7 +544,44 @@ class FastFlightKernel:
                 thrusts[...] = saturate(exact, below[:, :4] | below[:, 4:], exact @ allocation_t)
             return thrusts, count
 
+        self._thrusts_from_work = thrusts_from_work
+        self._state_rows = (qpos_t, qvel_t)
         return thrusts_from_state
+
+    def bind(self, qpos: np.ndarray, qvel: np.ndarray, qpos_index: np.ndarray,
+             qvel_index: np.ndarray) -> Callable[[], tuple[np.ndarray, int]]:
+        """``thrusts_from_state`` on persistent state arrays, gathered in place.
+
+        Args:
+            qpos, qvel: Flat state vectors that are updated in place between
+                calls (e.g. MuJoCo's ``data.qpos``, ``data.qvel``).
+            qpos_index: (7, N) indices into qpos: rows position xyz and
+                quaternion wxyz, one column per vehicle.
+            qvel_index: (6, N) indices into qvel: world linear velocity, body
+                angular velocity.
+
+        Returns:
+            A no-argument callable returning ``(thrusts, n_clipped)`` exactly
+            as ``thrusts_from_state(qpos[qpos_index].T, qvel[qvel_index].T)``
+            would, without the two temporary gathers. Valid after the first
+            :meth:`set_reference`.
+        """
+        if not self._ready:
+            raise RuntimeError("FastFlightKernel: call set_reference() before bind()")
+        qpos_t, qvel_t = self._state_rows
+        qpos_index = np.ascontiguousarray(qpos_index, dtype=np.intp)
+        qvel_index = np.ascontiguousarray(qvel_index, dtype=np.intp)
+        if qpos_index.shape != qpos_t.shape or qvel_index.shape != qvel_t.shape:
+            raise ValueError(f"FastFlightKernel.bind: index shapes must be {qpos_t.shape} and "
+                             f"{qvel_t.shape}, got {qpos_index.shape} and {qvel_index.shape}")
+        take_qpos, take_qvel, finish = qpos.take, qvel.take, self._thrusts_from_work
+
+        def thrusts_from_bound_state() -> tuple[np.ndarray, int]:
+            take_qpos(qpos_index, out=qpos_t)
+            take_qvel(qvel_index, out=qvel_t)
+            return finish()
+
+        return thrusts_from_bound_state
 
 
 def _kernel_table(controller: FlightController) -> tuple[list[int], list[int], np.ndarray]:

@@ -11,6 +11,7 @@ kinematic reference formation started on them, which the vehicles then track
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -99,11 +100,11 @@ class Plant:
         mujoco.mj_comPos(self.model, self.data)
         mujoco.mj_comVel(self.model, self.data)
 
-    def hardpoint_velocities(self) -> np.ndarray:
-        """World linear velocity of each hardpoint, (4, 3) [m/s], a fresh array
-        (MuJoCo's mj_objectVelocity on cvel; current after
-        :meth:`refresh_kinematics` or mj_forward)."""
-        out = np.empty((4, 3))
+    def hardpoint_velocities(self, out: np.ndarray | None = None) -> np.ndarray:
+        """World linear velocity of each hardpoint, (4, 3) [m/s], written to
+        ``out`` or a fresh array (MuJoCo's mj_objectVelocity on cvel; current
+        after :meth:`refresh_kinematics` or mj_forward)."""
+        out = np.empty((4, 3)) if out is None else out
         buffer, model, data = self._velocity_buffer, self.model, self.data
         for k, site in enumerate(self._hardpoint_site_ids):
             mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, site, buffer, 0)
@@ -189,6 +190,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     unstable = False
     qpos, qvel = data.qpos, data.qvel
     kernel = controller.fast_kernel(yaw_ref=0.0)
+    flight_step = None  # kernel.bind(...) after the first set_reference
     # Transposed gathers: one fancy index each, rows = state components.
     qpos_rows = (ids.qpos_adr[:, None] + np.arange(7)).T.copy()  # pos xyz + quat wxyz
     qvel_rows = (ids.qvel_adr[:, None] + np.arange(6)).T.copy()  # lin. world + ang. body
@@ -204,15 +206,16 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         # integration; bring them up to the current qpos, qvel before anything
         # reads them.
         plant.refresh_kinematics()
-        hard = plant.hardpoints().copy()
-        measured = hard[:, :2]
-        velocity = plant.hardpoint_velocities()
+        hard = hard_log[k]
+        hard[:] = plant.hardpoints()
+        measured = hard[:, :2]  # a view into the log; nothing below writes it
+        velocity = plant.hardpoint_velocities(out=vel_log[k])
         if use_reference and k > 0:
             # Kinematic model p_dot = u for the reference, pulled toward the plant.
             reference = project_edges(reference + u * period + anchor * (measured - reference), d,
                                       iterations=1)
         u_held = u
-        result = qp.solve(reference if use_reference else measured.copy())
+        result = qp.solve(reference if use_reference else measured)
         u = result.u
         if use_reference:
             # Feedforward: the reference's mean velocity over the last
@@ -227,10 +230,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             v_cmd = result.u + integral.update(u_held, velocity[:, :2]) if k > 0 else result.u
 
         t[k] = data.time
-        p_log[k], u_log[k], cmd_log[k], ref_log[k], hard_log[k] = (
-            measured, u, v_cmd, reference if use_reference else measured, hard)
-        vel_log[k] = velocity
-        slack[k] = result.slack
+        u_log[k], cmd_log[k], slack[k] = u, v_cmd, result.slack
+        if use_reference:
+            ref_log[k] = reference
         if options.record_state:
             qpos_log[k] = qpos
         if result.fallback:
@@ -240,8 +242,10 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         if k == samples - 1:
             break
         kernel.set_reference(v_cmd, z_ref)
+        if flight_step is None:
+            flight_step = kernel.bind(qpos, qvel, qpos_rows, qvel_rows)
         for _ in range(substeps):
-            thrusts, clipped = kernel.thrusts_from_state(qpos[qpos_rows].T, qvel[qvel_rows].T)
+            thrusts, clipped = flight_step()
             rotor_ctrl[:] = thrusts
             saturated += clipped
             if record_ctrl:
@@ -253,7 +257,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             elif touching:
                 touching.clear()
         problems = plant.warnings()
-        if problems or not np.all(np.isfinite(qpos)):
+        if problems or not math.isfinite(qpos.sum()):  # NaN and inf propagate into the sum
             unstable = True
             # MuJoCo resets data after a bad acceleration, so name the period instead.
             events.append(f"t={t[k]:.3f}..{t[k] + period:.3f} s: simulation unstable: "
@@ -261,6 +265,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             n = k + 1  # samples 0..k were logged before the bad steps
             break
     wall = time.perf_counter() - start
+    p_log[:n] = hard_log[:n, :, :2]
+    if not use_reference:
+        ref_log[:n] = p_log[:n]
     if fallback.sum() > len([e for e in events if "QP" in e]):
         events.append(f"... {int(fallback.sum())} QP fallbacks in total")
 

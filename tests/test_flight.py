@@ -411,6 +411,17 @@ def test_fast_kernel_matches_compute(gains, regime):
         exact = np.abs(ctrl.mixer.allocation_inverse @ ref.wrench.T).max()
         np.testing.assert_allclose(thrusts, ref.thrusts, rtol=0,
                                    atol=1e-12 * max(t_max, exact))
+        # bind(): the same numbers, gathered in place from flat state vectors.
+        thrusts = thrusts.copy()
+        qpos = np.concatenate([rng.normal(size=3), np.hstack([c["position"],
+                                                              c["quaternion"]]).ravel()])
+        qvel = np.concatenate([rng.normal(size=5), np.hstack([c["velocity"],
+                                                              c["omega"]]).ravel()])
+        bound = kernel.bind(qpos, qvel, (3 + 7 * np.arange(n)[:, None] + np.arange(7)).T,
+                            (5 + 6 * np.arange(n)[:, None] + np.arange(6)).T)
+        bound_thrusts, bound_count = bound()
+        np.testing.assert_array_equal(bound_thrusts, thrusts)
+        assert bound_count == count
         assert count == int(ref.clipped.sum())
         np.testing.assert_array_equal(kernel.clipped(), ref.clipped)
         assert thrusts.min() >= 0.0 and thrusts.max() <= t_max

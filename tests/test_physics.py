@@ -178,13 +178,41 @@ def test_physics_run_is_bit_identical_when_repeated() -> None:
         assert np.array_equal(a[name], b[name]), name
 
 
-def test_paper_exact_realization_runs_the_qp_on_the_measured_state() -> None:
-    """With --paper-exact the QP sees the MuJoCo hardpoints themselves."""
+@pytest.mark.parametrize("with_safety", [True, False])
+def test_default_and_paper_exact_run_the_qp_on_the_measured_state(with_safety: bool) -> None:
+    """By default and with --paper-exact the QP sees the MuJoCo hardpoints themselves, and
+    the command is the QP output plus the velocity integral, z_k+1 = z_k + k_I T (u_k - v)."""
     scenario = load_scenario()
-    log = run_physics(scenario, PhysicsOptions(duration=0.5, with_safety=False))
+    log = run_physics(scenario, PhysicsOptions(duration=0.5, with_safety=with_safety))
     assert str(log.extra["guidance_input"]) == "measured"
     np.testing.assert_array_equal(log.extra["reference"], log.p)
     np.testing.assert_array_equal(log.p, log.extra["hardpoints"][..., :2])
+    # Independent re-integration of z from the logged u and hardpoint velocities.
+    step = scenario.flight.velocity_integral_gain / scenario.guidance.control_rate
+    limit = scenario.flight.velocity_integral_limit
+    z = np.zeros((4, 2))
+    np.testing.assert_array_equal(log.extra["v_cmd"][0], log.u[0])
+    for k in range(1, len(log.t)):
+        z = np.clip(z + step * (log.u[k - 1] - log.extra["velocity"][k, :, :2]), -limit, limit)
+        np.testing.assert_allclose(log.extra["v_cmd"][k], log.u[k] + z, atol=1e-15)
+    assert np.abs(z).max() > 0
+
+
+def test_velocity_integral_breaks_the_tendon_deadlock_in_front_of_o2() -> None:
+    """Without integral action the 2-4 tendon's steady force holds the formation in front
+    of O2 (centroid x < 7 m at 30 s, at rest since ~16 s); with the default k_I = 2 1/s it
+    passes the obstacle and nears the target (README, "Why the measured realization
+    needs integral action")."""
+    scenario = load_scenario()
+    with_integral = run_physics(scenario, PhysicsOptions(duration=30.0, record_state=False))
+    without = run_physics(scenario.with_overrides(**{"flight.velocity_integral_gain": 0.0}),
+                          PhysicsOptions(duration=30.0, record_state=False))
+    c_with, c_without = with_integral.p.mean(axis=1), without.p.mean(axis=1)
+    assert c_without[-1, 0] < 7.0
+    assert np.abs(c_without[-1] - c_without[-1001]).max() < 1e-3  # at rest over 10 s
+    assert np.linalg.norm(c_with[-1] - np.array(scenario.target.position)) < 0.2
+    for log in (with_integral, without):
+        assert int(log.extra["collisions"]) == 0 and log.h_obstacle.min() > 0
 
 
 @pytest.mark.slow
@@ -231,3 +259,18 @@ def test_hardpoint_velocity_matches_rigid_body_formula_and_finite_differences() 
         mujoco.mj_kinematics(model, probe)
         positions.append(probe.site_xpos[ids.hardpoint_sites].copy())
     np.testing.assert_allclose(measured, (positions[0] - positions[1]) / (2 * h), atol=1e-7)
+
+
+def test_reference_realization_integrates_the_kinematic_model_and_is_tracked() -> None:
+    """guidance_input = "reference": the QP's input r obeys r_k+1 = r_k + T u_k up to the
+    edge projection (~1e-5 m per step), and the vehicles stay near it without contacts."""
+    scenario = load_scenario().with_overrides(**{"safety.guidance_input": "reference"})
+    log = run_physics(scenario, PhysicsOptions(duration=5.0, record_state=False))
+    assert str(log.extra["guidance_input"]) == "reference"
+    reference = log.extra["reference"]
+    period = 1.0 / scenario.guidance.control_rate
+    step_error = reference[1:] - (reference[:-1] + period * log.u[:-1])
+    assert np.abs(step_error).max() < 1e-4
+    np.testing.assert_array_equal(reference[0], log.p[0])
+    assert np.linalg.norm(reference - log.p, axis=2).max() < 0.3
+    assert int(log.extra["collisions"]) == 0
