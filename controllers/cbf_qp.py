@@ -38,23 +38,30 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg.lapack import dposv as _dposv
 
 from controllers.geometry import EDGES
 from controllers.osqp_session import SOLVED, USABLE_STATUS, OsqpSession, OsqpSolution
 
 OSQP_SETTINGS = dict(
-    eps_abs=1e-7,
-    eps_rel=1e-7,
+    eps_abs=5e-7,
+    eps_rel=0.0,
     polishing=False,
-    max_iter=200,
+    max_iter=60,
+    check_termination=10,
     warm_starting=True,
     verbose=False,
 )
-"""OSQP settings. Most iterates of the kinematic paper run meet every row to
-FEASIBILITY_TOL as they are; the rest, and about half of the physics run's
-(vehicle rows, LP-like states), are finished by the active-set steps of
-:meth:`CbfQp._certified`, which is why ADMM is capped at 200 iterations
-rather than OSQP's default 4000. OSQP's own polishing is off: it
+"""OSQP settings. The stopping test is absolute, 5e-7 on the primal and
+dual residuals, so a "solved" iterate meets every row to about that, under
+FEASIBILITY_TOL (a relative test would scale with |A x| ~ 1e2 on the CLF
+rows far from the target). Warm-started, most steps stop at the first or
+second check (every 10 iterations). The rest, LP-like states far from the
+target and about a fifth of a physics run's (vehicle rows, noisy states),
+are finished by the active-set steps of :meth:`CbfQp._certified` from
+OSQP's iterate, which is why ADMM is capped at 60 iterations rather than
+OSQP's default 4000 (measured on the paper's physics states: mean step
+71 us against 85 us at a cap of 200). OSQP's own polishing is off: it
 regularizes the KKT system and misses bounds by ~1e-6 here."""
 
 FEASIBILITY_TOL = 1e-6
@@ -180,15 +187,14 @@ class ConstraintRows:
 
 
 def _solve_gram(gram: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """nu with gram nu = b: LU when gram is well conditioned, else least squares
-    (a rank-deficient, degenerate active set)."""
-    try:
-        nu = np.linalg.solve(gram, b)
-        residual = np.abs(gram @ nu - b).max()
-        if residual <= 1e-10 + 1e-9 * np.abs(b).max():  # false for NaN too
-            return nu
-    except np.linalg.LinAlgError:
-        pass
+    """nu with gram nu = b for a symmetric positive semidefinite gram:
+    Cholesky (LAPACK dposv) when it is positive definite, else least squares
+    (a rank-deficient, degenerate working set)."""
+    if b.size == 0:
+        return b.copy()
+    _, nu, info = _dposv(gram, b)
+    if info == 0 and math.isfinite(float(nu.sum())):
+        return nu
     return np.linalg.lstsq(gram, b, rcond=None)[0]
 
 
@@ -272,11 +278,14 @@ class CbfQp:
         self._has_lower[self.row_box] = True
         self._is_equality = np.zeros(self.num_rows, dtype=bool)
         self._is_equality[self.row_edges] = True
+        self._equality_rows = np.flatnonzero(self._is_equality).tolist()
+        self._lower_only = np.flatnonzero(self._has_lower & ~self._is_equality)
+        self._signed: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 10)), np.zeros(0))
         self._edge_rhs: list[float] = []
         self._lower_changed = False
-        self._previous_active: np.ndarray | tuple[np.ndarray, np.ndarray] | None = None
+        self._previous_active: np.ndarray | list[int] | None = None
         """The last certified solution's active set: OSQP's dual y, or the
-        (upper-active, active) masks of :meth:`_active_set`."""
+        working set of :meth:`_active_set`."""
         self._use_public_api = use_public_api
 
         p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
@@ -500,34 +509,51 @@ class CbfQp:
         y = solution.y
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             return None
-        previous = self._previous_active
-        if isinstance(previous, np.ndarray):
-            previous = self._active_from_dual(previous)
-        guesses = ([previous] if previous is not None else []) + [
-            self._active_from_dual(y), self._active_from_primal(x)]
+        self._signed = self._signed_rows()
+        guesses = [self._active_from_dual(y), self._active_from_primal(x)]
+        if self._previous_active is not None:
+            previous = self._previous_active
+            if isinstance(previous, np.ndarray):  # OSQP's dual of the last solve
+                previous = self._active_from_dual(previous)
+            guesses.insert(0, previous)
         try:
-            for upper_active, active in guesses:
-                refined = self._active_set(upper_active, active)
+            for working in guesses:
+                refined = self._active_set(working)
                 if refined is not None:
-                    x, self._previous_active = refined[0], refined[1:]
+                    x, self._previous_active = refined
                     return x
             return self._primal_active_set()
         except np.linalg.LinAlgError:  # numerically singular working set: not certified
             return None
 
-    def _active_from_dual(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(upper-active, active) row masks from OSQP's dual y."""
-        upper_active = (y > ACTIVE_TOL) | self._is_equality
-        return upper_active, upper_active | (y < -ACTIVE_TOL)
+    def _signed_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every row as upper bounds G x <= h, shape (m + b, 10) and (m + b,):
+        rows 0..m-1 are A x <= upper, rows m.. are -A x <= -lower for the b
+        two-sided inequality rows (the box). An equality row is its upper
+        copy with a multiplier of free sign."""
+        lower_rows = self._lower_only
+        return (np.concatenate((self._A, -self._A[lower_rows])),
+                np.concatenate((self._upper, -self._lower[lower_rows])))
 
-    def _active_from_primal(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(upper-active, active) row masks: rows within PRIMAL_ACTIVE_TOL of a bound."""
+    def _active_from_dual(self, y: np.ndarray) -> list[int]:
+        """Working set (rows of :meth:`_signed_rows`) from OSQP's dual y:
+        the equality rows, then y > ACTIVE_TOL at the upper bound and
+        y < -ACTIVE_TOL at the lower one."""
+        upper = np.flatnonzero((y > ACTIVE_TOL) & ~self._is_equality)
+        lower = np.flatnonzero(y[self._lower_only] < -ACTIVE_TOL) + self.num_rows
+        return self._equality_rows + upper.tolist() + lower.tolist()
+
+    def _active_from_primal(self, x: np.ndarray) -> list[int]:
+        """Working set from OSQP's iterate: rows within PRIMAL_ACTIVE_TOL
+        (relative) of a bound."""
         ax = self._A @ x
-        upper_active = self._upper - ax <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(self._upper))
-        upper_active |= self._is_equality
-        lower_active = self._has_lower & (
-            ax - self._lower <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(self._lower)))
-        return upper_active, upper_active | lower_active
+        upper = self._upper - ax <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(self._upper))
+        upper = np.flatnonzero(upper & ~self._is_equality)
+        lower_rows = self._lower_only
+        bound = self._lower[lower_rows]
+        lower = np.flatnonzero(ax[lower_rows] - bound
+                               <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(bound))) + self.num_rows
+        return self._equality_rows + upper.tolist() + lower.tolist()
 
     def _primal_active_set(self) -> np.ndarray | None:
         """Textbook primal active-set method from Theorem 4's hover point.
@@ -583,46 +609,45 @@ class CbfQp:
                 at_upper[blocking] = blocking_upper
         return None
 
-    def _active_set(self, upper_active: np.ndarray, active: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Primal-dual active-set iterations from a guessed active set.
+    def _active_set(self, working: list[int]) -> tuple[np.ndarray, list[int]] | None:
+        """Primal-dual active-set iterations from a guessed working set.
 
-        Each iteration solves min 1/2 x^T P x on the active rows held at
-        their bounds: x = P^-1 A^T nu with (A P^-1 A^T) nu = b (least squares
-        for a rank-deficient set), multipliers mu = -nu. A row with a wrong-
-        signed multiplier is released; else the most violated inactive row is
-        added; else x is a KKT point of this strictly convex QP, hence its
-        unique optimum, and is returned with the final (upper-active, active)
-        masks. None after ACTIVE_SET_ITERATIONS.
+        On the signed rows G x <= h of :meth:`_signed_rows` (set by the
+        caller), each iteration solves min 1/2 x^T P x with the working rows
+        held at equality: x = P^-1 G_W^T nu with (G_W P^-1 G_W^T) nu = h_W,
+        multipliers lambda = -nu. An inequality row with lambda < 0 (nu > 0)
+        is released; else the most violated row is added; else x is returned
+        with the final working set if it is a KKT point of this strictly
+        convex QP, hence its unique optimum: every row met to
+        FEASIBILITY_TOL, the working rows held to FEASIBILITY_TOL,
+        stationarity exact by construction. None after ACTIVE_SET_ITERATIONS
+        or when the working set cannot be solved accurately.
         """
-        upper_active, active = upper_active.copy(), active.copy()
-        sign = np.empty(self.num_rows)
+        G, h = self._signed
+        p_inv = self._p_inv
+        n_eq = len(self._equality_rows)
+        working = list(working)
         for _ in range(ACTIVE_SET_ITERATIONS):
-            a = self._A[active]
-            b = np.where(upper_active, self._upper, self._lower)[active]
-            a_pinv = a * self._p_inv
+            a = G.take(working, axis=0)
+            b = h.take(working)
+            a_pinv = a * p_inv
             nu = _solve_gram(a_pinv @ a.T, b)
-            x = a_pinv.T @ nu
-            # mu = -nu must be >= 0 at an upper bound, <= 0 at a lower bound.
-            sign[:] = np.where(upper_active, 1.0, -1.0)
-            sign[self._is_equality] = 0.0
-            wrong = np.zeros(self.num_rows)
-            wrong[active] = sign[active] * nu
-            worst = int(np.argmax(wrong))
-            if wrong[worst] > ACTIVE_TOL * (1.0 + float(np.max(np.abs(nu), initial=0.0))):
-                active[worst] = upper_active[worst] = False
+            x = nu @ a_pinv
+            multipliers = nu.tolist()
+            scale = ACTIVE_TOL * (1.0 + max(map(abs, multipliers), default=0.0))
+            worst, release = scale, -1
+            for position in range(n_eq, len(multipliers)):
+                if multipliers[position] > worst:
+                    worst, release = multipliers[position], position
+            if release >= 0:
+                del working[release]
                 continue
-            ax = self._A @ x
-            over, under = ax - self._upper, self._lower - ax
-            over[active], under[active] = -np.inf, -np.inf
-            row_over, row_under = int(np.argmax(over)), int(np.argmax(under))
-            if max(over[row_over], under[row_under]) <= FEASIBILITY_TOL:
-                # The active rows hold by construction; verify all rows anyway.
-                if self._violation(x) > FEASIBILITY_TOL:
-                    return None
-                return x, upper_active, active
-            if over[row_over] >= under[row_under]:
-                active[row_over] = upper_active[row_over] = True
-            else:
-                active[row_under] = True
+            excess = G @ x - h
+            row = int(excess.argmax())
+            if excess[row] <= FEASIBILITY_TOL:
+                held = float(np.abs(a @ x - b).max(initial=0.0))
+                return (x, working) if held <= FEASIBILITY_TOL else None
+            if row in working:  # a working row not held: the solve was inaccurate
+                return None
+            working.append(row)
         return None

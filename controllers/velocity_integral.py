@@ -11,15 +11,21 @@ asks for in front of obstacle 2; the vehicles stand still while u stays
 non-zero, and the closed loop has a fixed point the kinematic model does
 not have (README, "Why the measured realization needs integral action").
 
-:class:`VelocityIntegral` adds z to the velocity reference sent to the
-flight controller, v_ref = u + z, with
+:class:`VelocityIntegral` turns the QP output into the velocity reference
+sent to the flight controller, v_ref = clip(u + z, -u_max, u_max), with
 
-    z_k+1 = clip(z_k + k_I T (u_k - v_k+1), -z_max, z_max)
+    z <- clip(z + k_I T (u_held - v), -z_max, z_max),  then  z <- v_ref - u
 
-per vehicle and axis: u_k is the input held over the last control period
-T, v_k+1 the velocity measured at its end (the hardpoint's, in xy). In
-steady state v = u. The clamp is the anti-windup (the state stops growing
-at the limit); size it above the largest steady force / (m_ff k_v).
+per vehicle and axis: u_held is the input held over the control period T
+that just ended, v the velocity measured at its end (the hardpoint's, in
+xy), u the new QP output. In steady state v = u. Two anti-windup measures:
+the clamp z_max, and the back-calculation z <- v_ref - u, which keeps z at
+what the command can actually carry when u + z would leave the box of
+eq. (2). The integral then only trims a steady offset inside the box the
+guidance designed for; in the QP's relay phase (u at +-u_max every other
+period) it cannot build up and push a vehicle past u_max (at 6 kg of
+payload an unclipped z drove vehicle 4 to 1.6 m/s toward O1 and the
+rotors touched it).
 """
 
 from __future__ import annotations
@@ -28,33 +34,44 @@ import numpy as np
 
 
 class VelocityIntegral:
-    """Clamped integral of u - v, one per vehicle and horizontal axis.
+    """Clamped, back-calculated integral of u - v, one per vehicle and axis.
 
     Args:
-        gain: k_I [1/s]; 0 disables (z stays 0).
+        gain: k_I [1/s]; 0 disables (z stays 0, v_ref = u).
         limit: z_max [m/s], per component.
         period: Control period T [s].
+        command_limit: u_max [m/s], the box of eq. (2) applied to v_ref.
         n_vehicles: N.
     """
 
-    def __init__(self, gain: float, limit: float, period: float, n_vehicles: int = 4) -> None:
-        if gain < 0 or limit < 0 or period <= 0:
-            raise ValueError(f"VelocityIntegral: need gain >= 0, limit >= 0, period > 0; got "
-                             f"gain={gain!r}, limit={limit!r}, period={period!r}")
+    def __init__(self, gain: float, limit: float, period: float, command_limit: float,
+                 n_vehicles: int = 4) -> None:
+        if gain < 0 or limit < 0 or period <= 0 or command_limit <= 0:
+            raise ValueError(f"VelocityIntegral: need gain >= 0, limit >= 0, period > 0, "
+                             f"command_limit > 0; got gain={gain!r}, limit={limit!r}, "
+                             f"period={period!r}, command_limit={command_limit!r}")
         self._step = gain * period
         self._limit = limit
+        self._command_limit = command_limit
         self.value = np.zeros((n_vehicles, 2))
         """z, shape (N, 2) [m/s]."""
 
-    def update(self, u_held: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        """Integrate one control period and return the new z (N, 2) [m/s].
+    def command(self, u: np.ndarray, u_held: np.ndarray | None,
+                velocity: np.ndarray | None) -> np.ndarray:
+        """Integrate one control period and return v_ref (N, 2) [m/s].
 
         Args:
-            u_held: The input applied over the period that just ended, (N, 2) [m/s].
+            u: The new QP output, (N, 2) [m/s].
+            u_held: The input applied over the period that just ended, (N, 2)
+                [m/s]; None on the first period (nothing to integrate yet).
             velocity: Measured horizontal velocity at its end, (N, 2) [m/s].
         """
-        if self._step:
-            z = self.value + self._step * (u_held - velocity)
+        if not self._step:
+            return u
+        z = self.value
+        if u_held is not None:
+            z = z + self._step * (u_held - velocity)
             np.clip(z, -self._limit, self._limit, out=z)
-            self.value = z
-        return self.value
+        command = np.clip(u + z, -self._command_limit, self._command_limit)
+        self.value = command - u
+        return command

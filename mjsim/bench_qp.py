@@ -3,7 +3,7 @@
 :class:`CvxpyQp` writes the same QP the way a research user typically would:
 cvxpy with a ``cp.Parameter`` for every coefficient and bound that changes
 with the state (the problem is DPP, so it is canonicalized once), OSQP as the
-backend with warm starts and the tolerances of ``controllers.cbf_qp``. A
+backend with warm starts and tolerances of 1e-7 (``CVXPY_EPS``). A
 cvxpy step is "set every parameter from the state in numpy, then
 ``problem.solve``"; a CbfQp step is :meth:`CbfQp.solve` (assembly + OSQP).
 Both are timed side by side on the same states in one process.
@@ -24,10 +24,17 @@ from typing import Any
 
 import numpy as np
 
-from controllers.cbf_qp import EDGE_RHS_FLUSH, OSQP_SETTINGS, CbfQp, QpParams
+from controllers.cbf_qp import EDGE_RHS_FLUSH, CbfQp, QpParams
 
 CVXPY_MAX_ITER = 4000
 """OSQP's default iteration cap, used on the cvxpy side."""
+
+CVXPY_EPS = 1e-7
+"""eps_abs = eps_rel on the cvxpy side. CbfQp stops at an absolute 5e-7
+(``OSQP_SETTINGS``); 1e-7 absolute plus relative is tighter near the
+target and comparable far from it, where |A x| ~ 1e2. The cvxpy step time
+is dominated by cvxpy's own work: the absolute 5e-7 setting gives a median
+within 2 % of this one (1638 vs 1611 us on 500 paper states)."""
 from controllers.geometry import EDGES, lambda_points
 from mjsim.guidance import qp_params
 from mjsim.scenario import Scenario
@@ -64,9 +71,9 @@ class CvxpyQp:
 
     Args:
         params: QP parameters.
-        solver_options: Passed to ``problem.solve``; defaults: the tolerances
-            of ``controllers.cbf_qp.OSQP_SETTINGS`` (eps 1e-7, no OSQP polish)
-            and OSQP's own default iteration cap (4000): CbfQp stops ADMM
+        solver_options: Passed to ``problem.solve``; defaults: eps_abs =
+            eps_rel = CVXPY_EPS, no OSQP polish, and OSQP's own default
+            iteration cap (4000): CbfQp stops ADMM
             earlier because it certifies inexact iterates with an active-set
             step, which a plain cvxpy user does not have.
     """
@@ -79,7 +86,7 @@ class CvxpyQp:
         self.params = params
         polish_key = "polish" if int(osqp.__version__.split(".")[0]) < 1 else "polishing"
         self.solver_options: dict[str, Any] = {
-            "eps_abs": OSQP_SETTINGS["eps_abs"], "eps_rel": OSQP_SETTINGS["eps_rel"],
+            "eps_abs": CVXPY_EPS, "eps_rel": CVXPY_EPS,
             "max_iter": CVXPY_MAX_ITER, polish_key: False,
         }
         self.solver_options.update(solver_options or {})

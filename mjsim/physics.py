@@ -162,7 +162,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     # Integral action on u - v (measured-state QP only; the reference
     # realization has position feedback instead).
     integral = VelocityIntegral(0.0 if use_reference else scenario.flight.velocity_integral_gain,
-                                scenario.flight.velocity_integral_limit, period)
+                                scenario.flight.velocity_integral_limit, period,
+                                command_limit=g.u_max)
 
     t = np.zeros(samples)
     p_log = np.zeros((samples, 4, 2))
@@ -227,7 +228,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             v_cmd = feedforward + tracking * (reference - measured)
         else:
             # u was held over the period that just ended: integrate its error.
-            v_cmd = result.u + integral.update(u_held, velocity[:, :2]) if k > 0 else result.u
+            v_cmd = integral.command(u, u_held if k > 0 else None, velocity[:, :2])
 
         t[k] = data.time
         u_log[k], cmd_log[k], slack[k] = u, v_cmd, result.slack

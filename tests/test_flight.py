@@ -695,25 +695,37 @@ def test_fast_kernel_flies_like_compute():
 # ---------------------------------------------------------------- velocity integral
 
 
-def test_velocity_integral_ramps_and_clamps_analytically() -> None:
+def test_velocity_integral_ramps_clamps_and_stays_in_the_box() -> None:
     from controllers.velocity_integral import VelocityIntegral
 
-    gain, limit, period = 2.0, 0.5, 0.01
-    integral = VelocityIntegral(gain, limit, period)
-    u = np.array([[0.3, -0.2], [0.0, 0.0], [1.0, 1.0], [-1.0, 0.5]])
+    gain, limit, period, u_max = 2.0, 0.5, 0.01, 1.0
+    integral = VelocityIntegral(gain, limit, period, command_limit=u_max)
+    u = np.array([[0.3, -0.2], [0.0, 0.0], [0.05, 0.1], [-0.1, 0.05]])
     v = np.zeros((4, 2))
-    for k in range(1, 11):
-        z = integral.update(u, v)
-        np.testing.assert_allclose(z, np.clip(k * gain * period * u, -limit, limit), rtol=1e-12)
-    for _ in range(1000):  # anti-windup: never beyond the clamp, and back at once
-        z = integral.update(u, v)
-    np.testing.assert_allclose(np.abs(z), np.where(u != 0, limit, 0.0))
-    z = integral.update(u, u + 1.0)  # error -1 everywhere
-    np.testing.assert_allclose(z, np.clip(np.sign(u) * limit - gain * period, -limit, limit))
-    off = VelocityIntegral(0.0, limit, period)
-    np.testing.assert_array_equal(off.update(u, v), 0.0)
+    np.testing.assert_array_equal(integral.command(u, None, None), u)  # first period
+    for k in range(1, 11):  # constant error u - v = u: a ramp of k_I T u per period
+        command = integral.command(u, u, v)
+        np.testing.assert_allclose(command, u + k * gain * period * u, rtol=1e-12)
+    for _ in range(2000):  # clamp: |z| <= z_max, and the command inside +-u_max
+        command = integral.command(u, u, v)
+    np.testing.assert_allclose(command, np.clip(u + np.sign(u) * limit, -u_max, u_max),
+                               rtol=1e-12)
+    assert np.abs(command).max() <= u_max
+    # Back-calculation: near the box, z is what the command can carry, u_max - u = 0.1,
+    # however long the error lasts (no windup), and a reversal acts at once.
+    near_box = np.full((4, 2), 0.9)
+    fresh = VelocityIntegral(gain, limit, period, command_limit=u_max)
+    for _ in range(500):
+        command = fresh.command(near_box, near_box, v)
+    np.testing.assert_allclose(command, u_max)
+    np.testing.assert_allclose(fresh.value, u_max - near_box, rtol=1e-12)
+    command = fresh.command(-near_box, near_box, near_box + 0.5)  # error -0.5
+    np.testing.assert_allclose(command, -near_box + (u_max - 0.9) - gain * period * 0.5,
+                               rtol=1e-12)
+    off = VelocityIntegral(0.0, limit, period, command_limit=u_max)
+    np.testing.assert_array_equal(off.command(u, u, v), u)
     with pytest.raises(ValueError, match="gain"):
-        VelocityIntegral(-1.0, limit, period)
+        VelocityIntegral(-1.0, limit, period, command_limit=u_max)
 
 
 def test_velocity_integral_removes_a_steady_force_offset() -> None:
@@ -725,11 +737,12 @@ def test_velocity_integral_removes_a_steady_force_offset() -> None:
     m, k_v, force = 1.25, 12.0, 2.8  # kg, 1/s, N (the 2-4 tendon at the deadlock)
     period, dt = 0.01, 0.001
     u_ref = np.tile([0.1, 0.0], (4, 1))
-    integral = VelocityIntegral(2.0, 0.5, period)
-    v, z = np.zeros((4, 2)), np.zeros((4, 2))
+    integral = VelocityIntegral(2.0, 0.5, period, command_limit=1.0)
+    v = np.zeros((4, 2))
+    command = integral.command(u_ref, None, None)
     for _ in range(3000):  # 30 s
-        for _ in range(10):  # m v_dot = m k_v (u + z - v) - F, explicit Euler at 1 ms
-            v = v + dt * (k_v * (u_ref + z - v) - np.array([force, 0.0]) / m)
-        z = integral.update(u_ref, v)
-    np.testing.assert_allclose(z[:, 0], force / (m * k_v), rtol=1e-6)
+        for _ in range(10):  # m v_dot = m k_v (v_ref - v) - F, explicit Euler at 1 ms
+            v = v + dt * (k_v * (command - v) - np.array([force, 0.0]) / m)
+        command = integral.command(u_ref, u_ref, v)
+    np.testing.assert_allclose(integral.value[:, 0], force / (m * k_v), rtol=1e-6)
     np.testing.assert_allclose(v, u_ref, atol=1e-6)

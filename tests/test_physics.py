@@ -189,24 +189,27 @@ def test_default_and_paper_exact_run_the_qp_on_the_measured_state(with_safety: b
     np.testing.assert_array_equal(log.p, log.extra["hardpoints"][..., :2])
     # Independent re-integration of z from the logged u and hardpoint velocities.
     step = scenario.flight.velocity_integral_gain / scenario.guidance.control_rate
-    limit = scenario.flight.velocity_integral_limit
+    limit, u_max = scenario.flight.velocity_integral_limit, scenario.guidance.u_max
     z = np.zeros((4, 2))
-    np.testing.assert_array_equal(log.extra["v_cmd"][0], log.u[0])
+    np.testing.assert_array_equal(log.extra["v_cmd"][0], np.clip(log.u[0], -u_max, u_max))
     for k in range(1, len(log.t)):
         z = np.clip(z + step * (log.u[k - 1] - log.extra["velocity"][k, :, :2]), -limit, limit)
-        np.testing.assert_allclose(log.extra["v_cmd"][k], log.u[k] + z, atol=1e-15)
+        command = np.clip(log.u[k] + z, -u_max, u_max)
+        z = command - log.u[k]
+        np.testing.assert_allclose(log.extra["v_cmd"][k], command, atol=1e-15)
     assert np.abs(z).max() > 0
+    assert np.abs(log.extra["v_cmd"]).max() <= u_max
 
 
 def test_velocity_integral_breaks_the_tendon_deadlock_in_front_of_o2() -> None:
     """Without integral action the 2-4 tendon's steady force holds the formation in front
-    of O2 (centroid x < 7 m at 30 s, at rest since ~16 s); with the default k_I = 2 1/s it
+    of O2 (centroid x < 7 m at 35 s, at rest since ~10 s); with the default k_I = 2 1/s it
     passes the obstacle and nears the target (README, "Why the measured realization
     needs integral action")."""
     scenario = load_scenario()
-    with_integral = run_physics(scenario, PhysicsOptions(duration=30.0, record_state=False))
+    with_integral = run_physics(scenario, PhysicsOptions(duration=35.0, record_state=False))
     without = run_physics(scenario.with_overrides(**{"flight.velocity_integral_gain": 0.0}),
-                          PhysicsOptions(duration=30.0, record_state=False))
+                          PhysicsOptions(duration=35.0, record_state=False))
     c_with, c_without = with_integral.p.mean(axis=1), without.p.mean(axis=1)
     assert c_without[-1, 0] < 7.0
     assert np.abs(c_without[-1] - c_without[-1001]).max() < 1e-3  # at rest over 10 s
