@@ -86,8 +86,8 @@ PRIMAL_ACTIVE_TOL = 1e-4
 ACTIVE_SET_ITERATIONS = 20
 """Cap on the active-set iterations that certify a solution OSQP left inexact."""
 
-PRIMAL_ACTIVE_SET_ITERATIONS = 100
-"""Cap on the primal active-set iterations of the last-resort solve."""
+DUAL_ACTIVE_SET_ITERATIONS = 50
+"""Cap on the rows the last-resort dual active-set method adds."""
 
 EDGE_RHS_FLUSH = 1e-12
 """Edge right-hand sides -k (|p_ij| - d) below this [m/s] are set to 0.
@@ -491,14 +491,15 @@ class CbfQp:
         np.maximum(over, self._lower - ax, out=over)
         return float(over.max())
 
-    def _certified(self, solution: _OsqpSolution) -> np.ndarray | None:
+    def _certified(self, solution: OsqpSolution) -> np.ndarray | None:
         """A feasible, optimal point from this OSQP result, or None.
 
         OSQP's iterate is taken when OSQP reports ``solved`` and it meets
         every row to FEASIBILITY_TOL (the common case; a non-finite iterate
-        fails that test too). Otherwise OSQP's active set, guessed from its
-        dual and then from its primal iterate, seeds :meth:`_active_set`,
-        which returns only KKT points.
+        fails that test too). Otherwise :meth:`_active_set`, which returns
+        only KKT points, is seeded with the previous step's active set, then
+        with the active set guessed from OSQP's dual and from its primal
+        iterate; last, :meth:`_dual_active_set` solves from scratch.
         """
         status, x = solution.status_val, solution.x
         if status not in USABLE_STATUS:
@@ -522,7 +523,7 @@ class CbfQp:
                 if refined is not None:
                     x, self._previous_active = refined
                     return x
-            return self._primal_active_set()
+            return self._dual_active_set()
         except np.linalg.LinAlgError:  # numerically singular working set: not certified
             return None
 
@@ -555,58 +556,65 @@ class CbfQp:
                                <= PRIMAL_ACTIVE_TOL * (1.0 + np.abs(bound))) + self.num_rows
         return self._equality_rows + upper.tolist() + lower.tolist()
 
-    def _primal_active_set(self) -> np.ndarray | None:
-        """Textbook primal active-set method from Theorem 4's hover point.
+    def _dual_active_set(self) -> np.ndarray | None:
+        """Goldfarb-Idnani dual active-set method on the signed rows G x <= h.
 
-        Starts at the minimum-norm u that meets the edge rows (u = 0 when the
-        edges are exact) with each slack at the value that meets its CLF row,
-        which is feasible in the safe set. The working set stays linearly
-        independent (a blocking row always has a_i . p != 0 while A_W p = 0),
-        so degenerate active sets cannot make it cycle the way a guessed set
-        can. Returns the optimum, or None if the start is infeasible (the
-        state has left the safe set) or the iteration cap is hit.
+        The last-resort certificate: it needs no feasible start (unlike a
+        primal method from Theorem 4's hover point, which fails for states
+        just outside the safe set) and keeps its working set linearly
+        independent, so degenerate optima (as many active rows as
+        variables) do not make it cycle. Goldfarb and Idnani, Math.
+        Programming 27 (1983) 1-33, with P = diag and the working-set solves
+        redone each iteration (at most 10 rows).
+
+        Starts at the minimum of 1/2 x^T P x on the equality rows; the
+        multipliers of the working inequality rows stay >= 0 throughout
+        (dual feasibility), and the most violated row is added, releasing
+        working rows whose multiplier would turn negative, until every row
+        holds. Returns the optimum, or None (infeasible, or the cap).
         """
-        A, lower, upper = self._A, self._lower, self._upper
-        eq = self._is_equality
-        a_eq = A[eq]
-        x = a_eq.T @ _solve_gram(a_eq @ a_eq.T, upper[eq])
-        ax = A @ x
-        x[8] = max(0.0, ax[self.row_clf_target] - upper[self.row_clf_target])
-        x[9] = max(0.0, ax[self.row_clf_circle] - upper[self.row_clf_circle])
-        if self._violation(x) > FEASIBILITY_TOL:
-            return None
-        working = eq.copy()
-        at_upper = eq.copy()
-        for _ in range(PRIMAL_ACTIVE_SET_ITERATIONS):
-            a = A[working]
-            b = np.where(at_upper, upper, lower)[working]
-            a_pinv = a * self._p_inv
-            nu = _solve_gram(a_pinv @ a.T, b)
-            step = a_pinv.T @ nu - x
-            if float(np.max(np.abs(step))) <= 1e-12:
-                sign = np.where(at_upper, 1.0, -1.0)[working]
-                sign[eq[working]] = 0.0
-                wrong = sign * nu  # > 0: multiplier mu = -nu has the wrong sign
-                worst = int(np.argmax(wrong))
-                if wrong[worst] <= ACTIVE_TOL * (1.0 + float(np.max(np.abs(nu)))):
-                    return x if self._violation(x) <= FEASIBILITY_TOL else None
-                row = np.flatnonzero(working)[worst]
-                working[row] = at_upper[row] = False
-                continue
-            ax, a_step = A @ x, A @ step
-            alpha, blocking, blocking_upper = 1.0, -1, False
-            with np.errstate(divide="ignore", invalid="ignore"):
-                to_upper = np.where(~working & (a_step > 1e-14), (upper - ax) / a_step, np.inf)
-                to_lower = np.where(~working & (a_step < -1e-14), (lower - ax) / a_step, np.inf)
-            i_up, i_lo = int(np.argmin(to_upper)), int(np.argmin(to_lower))
-            if to_upper[i_up] < alpha:
-                alpha, blocking, blocking_upper = max(0.0, float(to_upper[i_up])), i_up, True
-            if to_lower[i_lo] < alpha:
-                alpha, blocking, blocking_upper = max(0.0, float(to_lower[i_lo])), i_lo, False
-            x = x + alpha * step
-            if blocking >= 0:
-                working[blocking] = True
-                at_upper[blocking] = blocking_upper
+        G, h = self._signed
+        p_inv = self._p_inv
+        eq = self._equality_rows
+        n_eq = len(eq)
+        a = G[eq]
+        nu = _solve_gram((a * p_inv) @ a.T, h[eq])
+        x = (nu @ a) * p_inv
+        working = list(eq)
+        multipliers = (-nu).tolist()  # lambda of P x + G_W^T lambda = 0
+        for _ in range(DUAL_ACTIVE_SET_ITERATIONS):
+            excess = G @ x - h
+            excess[working] = -np.inf
+            row = int(excess.argmax())
+            violation = float(excess[row])
+            if violation <= FEASIBILITY_TOL:
+                return x if self._violation(x) <= FEASIBILITY_TOL else None
+            n_p = G[row]
+            added = 0.0  # the new row's multiplier
+            while True:  # take the step that satisfies `row`, releasing rows on the way
+                a = G.take(working, axis=0)
+                a_pinv = a * p_inv
+                r = _solve_gram(a_pinv @ a.T, a_pinv @ n_p)
+                z = (n_p - r @ a) * p_inv  # primal direction, G_W z = 0
+                curvature = float(n_p @ z)
+                full = violation / curvature if curvature > 1e-12 * float(n_p @ n_p) else math.inf
+                partial, release = math.inf, -1
+                for position in range(n_eq, len(working)):
+                    if r[position] > 1e-12 and multipliers[position] / r[position] < partial:
+                        partial, release = multipliers[position] / r[position], position
+                step = min(full, partial)
+                if step == math.inf:
+                    return None  # the rows cannot all hold: infeasible
+                if full < math.inf:
+                    x = x - step * z
+                    violation -= step * curvature
+                multipliers = [m - step * ri for m, ri in zip(multipliers, r.tolist())]
+                added += step
+                if step == full:
+                    working.append(row)
+                    multipliers.append(added)
+                    break
+                del working[release], multipliers[release]
         return None
 
     def _active_set(self, working: list[int]) -> tuple[np.ndarray, list[int]] | None:
