@@ -4,9 +4,11 @@ Per physics step (dt = ``sim.timestep``) the flight controller maps the
 held velocity command to rotor thrusts, which enter MuJoCo only through the
 rotor actuators (``data.ctrl``). Every ``control_substeps`` steps the QP is
 solved and its output held (zero-order hold), either on the hardpoints' xy
-(``safety.guidance_input = "measured"``, and ``--paper-exact``) or on a
-kinematic reference formation started on them, which the vehicles then track
-(``"reference"``, the default; see README). Nothing else touches the state.
+(``safety.guidance_input = "measured"``, the default, and ``--paper-exact``;
+the command is then the QP output plus the velocity integral of
+controllers/velocity_integral.py) or on a kinematic reference formation
+started on them, which the vehicles then track (``"reference"``; see README).
+Nothing else touches the state.
 """
 
 from __future__ import annotations

@@ -124,8 +124,9 @@ class Safety:
             each hardpoint), the boom radius and the tracking error.
         vehicle_radius: Radius of a disc around each hardpoint that gets its
             own barrier of the form (12) [m]; 0 disables those rows.
-        guidance_input: What the QP is solved on. "measured": the MuJoCo
-            hardpoints every control period (the literal realization).
+        guidance_input: What the QP is solved on. "measured" (default): the
+            MuJoCo hardpoints every control period (the literal
+            realization), with the velocity integral of ``[flight]``.
             "reference": a reference formation integrated from the QP's own
             output (so p_dot = u holds exactly for it) and pulled toward the
             measured hardpoints at ``anchor_bandwidth``; the vehicles track
