@@ -498,16 +498,21 @@ class FastFlightKernel:
         hc, mz, sig, nrm = work[_HC], work[_MZ], work[_SIG], work[_NRM]
         lift = np.array(MIN_LIFT_FRACTION * self._mass * GRAVITY)
         take = work.take
-        num_rows, den_rows = np.array(_RATIO_NUMERATORS), np.array(_RATIO_DENOMINATORS)
-        num, den = (np.zeros((len(num_rows), self.n_vehicles)) for _ in range(2))
+        # Each stage gathers both operands with one take into a stacked
+        # buffer and combines its two halves.
+        n_v = self.n_vehicles
+        ratio_rows = np.array(_RATIO_NUMERATORS + _RATIO_DENOMINATORS)
+        ratio_operands = np.zeros((len(ratio_rows), n_v))
+        num, den = np.split(ratio_operands, 2)
         ratios = work[_RATIOS]
-        left_rows = np.array([i for i, _ in _PRODUCT_FACTORS])
-        right_rows = np.array([j for _, j in _PRODUCT_FACTORS])
-        left, right = (np.zeros((len(left_rows), self.n_vehicles)) for _ in range(2))
+        product_rows = np.array([i for i, _ in _PRODUCT_FACTORS] + [j for _, j in _PRODUCT_FACTORS])
+        product_operands = np.zeros((len(product_rows), n_v))
+        left, right = np.split(product_operands, 2)
         products = work[_PRODUCTS]
-        feature_rows, factor_rows = self._feature_rows, self._factor_rows
-        features, factors, terms = (np.zeros((len(feature_rows), self.n_vehicles))
-                                    for _ in range(3))
+        term_rows = np.concatenate((self._feature_rows, self._factor_rows))
+        term_operands = np.zeros((len(term_rows), n_v))
+        features, factors = np.split(term_operands, 2)
+        terms = np.zeros((len(self._feature_rows), n_v))
         gemm = terms.T.dot
         table, out, below, lower = self._table, self._out, self._below, self._lower
         thrusts = out[:, :4]
@@ -529,11 +534,12 @@ class FastFlightKernel:
             maximum(hc, fz, out=mz)
             hypot(fy, mz, out=sig)
             hypot(fx, sig, out=nrm)
-            divide(take(num_rows, 0, num, "clip"), take(den_rows, 0, den, "clip"), out=ratios)
-            multiply(take(left_rows, 0, left, "clip"), take(right_rows, 0, right, "clip"),
-                     out=products)
-            multiply(take(feature_rows, 0, features, "clip"),
-                     take(factor_rows, 0, factors, "clip"), out=terms)
+            take(ratio_rows, 0, ratio_operands, "clip")
+            divide(num, den, out=ratios)
+            take(product_rows, 0, product_operands, "clip")
+            multiply(left, right, out=products)
+            take(term_rows, 0, term_operands, "clip")
+            multiply(features, factors, out=terms)
             gemm(table, out)
             less(out, lower, out=below)
             count = count_nonzero(below)

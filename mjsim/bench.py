@@ -23,6 +23,10 @@ from mjsim.runlog import atomic_write_json
 from mjsim.scenario import Scenario
 
 
+PHYSICS_REPEATS = 3
+"""Timed (run, replay) pairs; the machine is shared, so medians are reported."""
+
+
 def replay_seconds(scenario: Scenario, ctrl: np.ndarray) -> tuple[float, np.ndarray]:
     """Wall time of mj_step alone, replaying a physics run's rotor commands.
 
@@ -53,20 +57,36 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True) -> dict[str, 
                                "kinematic_run_wall_s": time.perf_counter() - start}
     results.update(bench_qp(kinematic.p, scenario))
     if physics:
-        # The run logs data.ctrl at every step for the replay (one row copy
-        # per step, counted against the run).
-        log = run_physics(scenario, PhysicsOptions(record_state=False, record_ctrl=True))
-        bare, final_qpos = replay_seconds(scenario, log.extra["ctrl"])
+        # One untimed run records data.ctrl at every step; then PHYSICS_REPEATS
+        # interleaved pairs (closed-loop run, open-loop replay of those
+        # commands), each pair back to back so that both see the same
+        # machine load. Medians are reported, with every sample.
+        recorded = run_physics(scenario, PhysicsOptions(record_state=False, record_ctrl=True))
+        ctrl = recorded.extra["ctrl"]
+        runs, bares, diffs = [], [], []
+        for _ in range(PHYSICS_REPEATS):
+            log = run_physics(scenario, PhysicsOptions(record_state=False))
+            if not np.array_equal(log.p, recorded.p):
+                raise RuntimeError("physics run is not deterministic: replay would not match")
+            bare, final_qpos = replay_seconds(scenario, ctrl)
+            runs.append(log.wall_time_s)
+            bares.append(bare)
+            diffs.append(float(np.max(np.abs(final_qpos - recorded.extra["final_qpos"]))))
+        ratios = [run / bare for run, bare in zip(runs, bares)]
+        run_median = float(np.median(runs))
         results.update({
-            "physics_run_wall_s": log.wall_time_s,
-            "bare_step_wall_s": bare,
-            "physics_steps": int(len(log.extra["ctrl"])),
-            "bare_replay_max_qpos_diff": float(np.max(np.abs(final_qpos
-                                                             - log.extra["final_qpos"]))),
-            "physics_overhead_ratio": log.wall_time_s / bare,
-            "physics_overhead_us_per_step": (log.wall_time_s - bare) / len(log.extra["ctrl"]) * 1e6,
-            "real_time_factor": float(log.t[-1]) / log.wall_time_s,
-            "qp_failures": int(log.qp_fallback.sum()),
+            "physics_run_wall_s": run_median,
+            "bare_step_wall_s": float(np.median(bares)),
+            "physics_steps": int(len(ctrl)),
+            "physics_repeats": PHYSICS_REPEATS,
+            "physics_run_wall_s_samples": runs,
+            "bare_step_wall_s_samples": bares,
+            "bare_replay_max_qpos_diff": max(diffs),
+            "physics_overhead_ratio": float(np.median(ratios)),
+            "physics_overhead_us_per_step": float(np.median(
+                [(run - bare) / len(ctrl) * 1e6 for run, bare in zip(runs, bares)])),
+            "real_time_factor": float(recorded.t[-1]) / run_median,
+            "qp_failures": int(recorded.qp_fallback.sum()),
         })
     atomic_write_json(out / "bench.json", results)
     for key, value in results.items():

@@ -277,3 +277,21 @@ def test_reference_realization_integrates_the_kinematic_model_and_is_tracked() -
     np.testing.assert_array_equal(reference[0], log.p[0])
     assert np.linalg.norm(reference - log.p, axis=2).max() < 0.3
     assert int(log.extra["collisions"]) == 0
+
+
+def test_open_loop_replay_of_the_rotor_commands_reproduces_the_run() -> None:
+    """Replaying the logged data.ctrl open loop on a fresh plant gives bit for bit the
+    closed-loop run's final state: nothing but the rotor actuators drove the vehicles
+    (no xfrc_applied, mocap or state writes), and it is the bench's bare loop."""
+    from mjsim.bench import replay_seconds
+
+    scenario = load_scenario()
+    log = run_physics(scenario, PhysicsOptions(duration=2.0, record_state=False,
+                                               record_ctrl=True))
+    ctrl = log.extra["ctrl"]
+    assert ctrl.shape == (2000, 16) and np.all(ctrl >= 0.0)
+    _, final_qpos = replay_seconds(scenario, ctrl)
+    np.testing.assert_array_equal(final_qpos, log.extra["final_qpos"])
+    # And the commands matter: a perturbed replay diverges.
+    _, perturbed = replay_seconds(scenario, ctrl * (1.0 + 1e-3))
+    assert np.abs(perturbed - log.extra["final_qpos"]).max() > 1e-6
