@@ -43,15 +43,15 @@ from scipy.linalg.lapack import dposv as _dposv
 from controllers.geometry import EDGES
 from controllers.osqp_session import SOLVED, USABLE_STATUS, OsqpSession, OsqpSolution
 
-OSQP_SETTINGS = dict(
-    eps_abs=5e-7,
-    eps_rel=0.0,
-    polishing=False,
-    max_iter=60,
-    check_termination=10,
-    warm_starting=True,
-    verbose=False,
-)
+OSQP_SETTINGS = {
+    "eps_abs": 5e-7,
+    "eps_rel": 0.0,
+    "polishing": False,
+    "max_iter": 60,
+    "check_termination": 10,
+    "warm_starting": True,
+    "verbose": False,
+}
 """OSQP settings. The stopping test is absolute, 5e-7 on the primal and
 dual residuals, so a "solved" iterate meets every row to about that, under
 FEASIBILITY_TOL (a relative test would scale with |A x| ~ 1e2 on the CLF
@@ -373,7 +373,7 @@ class CbfQp:
             for r, (xi, yi, ex, ey, n2) in enumerate(edges):
                 # segment p_i - t (p_i - p_j), t in [0, 1]
                 t = ((ox - xi) * ex + (oy - yi) * ey) / -n2
-                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                t = 0.0 if t < 0.0 else (min(t, 1.0))
                 px, py = xi - t * ex, yi - t * ey
                 dist2 = (px - ox) * (px - ox) + (py - oy) * (py - oy)
                 if dist2 < best:

@@ -86,9 +86,9 @@ class OsqpSession:
                 kwargs["u"] = upper
             self._public.update(**kwargs)
             return True
-        if lower is not None or upper is not None:
-            if self._ext.update_data_vec(q=None, l=lower, u=upper):
-                return False
+        if (lower is not None or upper is not None) and self._ext.update_data_vec(
+                q=None, l=lower, u=upper):
+            return False
         return not self._ext.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
 
     def solve(self, eps: float | None = None, max_iter: int | None = None) -> OsqpSolution:

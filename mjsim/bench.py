@@ -22,7 +22,6 @@ from mjsim.physics import PhysicsOptions, Plant, run_physics
 from mjsim.runlog import atomic_write_json
 from mjsim.scenario import Scenario
 
-
 PHYSICS_REPEATS = 3
 """Timed (run, replay) pairs; the machine is shared, so medians are reported."""
 
@@ -77,7 +76,7 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True) -> dict[str, 
         results.update({
             "physics_run_wall_s": run_median,
             "bare_step_wall_s": float(np.median(bares)),
-            "physics_steps": int(len(ctrl)),
+            "physics_steps": len(ctrl),
             "physics_repeats": PHYSICS_REPEATS,
             "physics_run_wall_s_samples": runs,
             "bare_step_wall_s_samples": bares,

@@ -168,15 +168,15 @@ def summary_lines(metrics: dict[str, Any]) -> list[str]:
     """A short human-readable summary for stdout."""
     clear = ", ".join(f"{c:+.3f}" for c in metrics["obstacle_clearance_min_m"]) or "none"
     lines = [
-        f"{metrics['mode']} run '{metrics['scenario']}': {metrics['duration_s']:.1f} s simulated "
-        f"in {metrics['wall_time_s']:.2f} s",
+        (f"{metrics['mode']} run '{metrics['scenario']}': {metrics['duration_s']:.1f} s "
+         f"simulated in {metrics['wall_time_s']:.2f} s"),
         f"  obstacle clearance min [m]: {clear}",
-        f"  diag13 [m]: {metrics['diag13_min_m']:.3f} .. {metrics['diag13_max_m']:.3f}; "
-        f"edge drift max: {metrics['edge_length_drift_max_m']:.2e} m",
-        f"  |u|_inf max: {metrics['control_inf_norm_max_mps']:.6f} m/s; "
-        f"QP failures: {metrics['qp_failures']}",
-        f"  final centroid error: {metrics['final_centroid_error_m']:.3f} m; "
-        f"standoff error: {metrics['final_standoff_error_m']:.3f} m",
+        (f"  diag13 [m]: {metrics['diag13_min_m']:.3f} .. {metrics['diag13_max_m']:.3f}; "
+         f"edge drift max: {metrics['edge_length_drift_max_m']:.2e} m"),
+        (f"  |u|_inf max: {metrics['control_inf_norm_max_mps']:.6f} m/s; "
+         f"QP failures: {metrics['qp_failures']}"),
+        (f"  final centroid error: {metrics['final_centroid_error_m']:.3f} m; "
+         f"standoff error: {metrics['final_standoff_error_m']:.3f} m"),
     ]
     if "collisions" in metrics:
         lines.append(

@@ -24,8 +24,8 @@ import numpy as np
 from controllers.cbf_qp import CbfQp
 from controllers.flight import FlightController, FlightGains
 from controllers.geometry import lambda_points_batch
-from controllers.velocity_integral import VelocityIntegral
 from controllers.vehicle import QuadrotorParams
+from controllers.velocity_integral import VelocityIntegral
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
 from mjsim.guidance import qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS, project_edges
@@ -186,9 +186,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     saturated = 0
     contact_events = 0
     touching: set[tuple[int, int]] = set()
-    obstacle_geoms = set(int(g_) for g_ in ids.obstacle_geoms)
-    moving_geoms = set(int(g_) for g_ in np.concatenate([ids.vehicle_geoms.ravel(),
-                                                          ids.boom_geoms]))
+    obstacle_geoms = {int(g_) for g_ in ids.obstacle_geoms}
+    moving_geoms = {int(g_) for g_ in np.concatenate([ids.vehicle_geoms.ravel(), ids.boom_geoms])}
     events: list[str] = []
     unstable = False
     qpos, qvel = data.qpos, data.qvel

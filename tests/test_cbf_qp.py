@@ -14,8 +14,8 @@ import osqp
 import pytest
 
 from controllers.cbf_qp import EDGE_RHS_FLUSH, CbfQp, QpParams
-from controllers.osqp_session import OsqpSession, OsqpSolution
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
+from controllers.osqp_session import OsqpSession, OsqpSolution
 from mjsim.guidance import qp_params
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario

@@ -99,7 +99,7 @@ def test_unwritable_out_is_rejected_before_any_work(tmp_path: Path, capsys) -> N
 def test_bad_input_in_a_real_process_prints_no_traceback(tmp_path: Path) -> None:
     path = _write(tmp_path, _replace("eta = 5.0", "eta = -5.0"))
     result = subprocess.run([sys.executable, "-m", "mjsim.cli", "kinematic", path, "--out",
-                             str(tmp_path / "o")], capture_output=True, text=True,
+                             str(tmp_path / "o")], capture_output=True, text=True, check=False,
                             env={**os.environ, "PYTHONWARNINGS": "ignore"})
     assert result.returncode == EXIT_INPUT
     assert "Traceback" not in result.stderr
