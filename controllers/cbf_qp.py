@@ -28,7 +28,9 @@ U_2 = (|p_1c| - R)^2 / 2; obstacle rows -dh_m/dt with lambda* held fixed;
 vehicle rows -d|p_k,o|/dt.
 
 OSQP is set up once with a fixed sparsity pattern; every step only updates
-the matrix values and bounds and warm-starts from the previous solution.
+the matrix values and bounds and warm-starts from the previous solution
+(:class:`~controllers.osqp_session.OsqpSession`). An iterate is accepted
+only when certified: see :meth:`CbfQp.solve` and :meth:`CbfQp._certified`.
 """
 
 from __future__ import annotations
@@ -71,10 +73,11 @@ REFINE_EPS = 1e-9
 """Tolerance of the second OSQP solve when the first one cannot be certified."""
 
 RECOVERY_MAX_ITER = 4000
-"""ADMM cap of the two recovery solves (OSQP's default). States with a
-degenerate active set (as many active rows as variables, e.g. box limits,
-vehicle and CLF rows at once) can defeat both the 200-iteration first solve
-and the active-set steps; the physics runs meet a few per 10^4 steps."""
+"""ADMM cap of the two recovery solves (OSQP's default). They run only when
+every active-set certificate has failed, which no state of the paper's
+physics runs or mass sweeps reached after the dual active-set method was
+added (it took degenerate states, with as many active rows as variables,
+just outside the safe set)."""
 
 ACTIVE_TOL = 1e-7
 """|y| above which OSQP's dual marks a row active (the first active-set guess)."""
