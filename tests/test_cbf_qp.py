@@ -325,14 +325,15 @@ def test_objective_matches_clarabel_on_the_paper_run(paper_log: RunLog, params: 
         p = paper_log.p[k]
         f_ref, x_ref = clarabel_reference(qp, p)
         f_ours = objective(params, paper_log.u[k], paper_log.slack[k])
-        # 1e-4 relative: OSQP stops at eps 1e-7 on rows of size up to ~1e2; the
-        # observed agreement is ~1e-6. 1e-12 absolute covers a vanishing cost.
+        # 1e-4 relative: OSQP stops at an absolute 5e-7 residual (active-set certified
+        # points are exact); the observed agreement is ~1e-6. 1e-12 absolute covers a
+        # vanishing cost.
         assert f_ours == pytest.approx(f_ref, rel=1e-4, abs=1e-12), k
         # The reference is itself feasible for our rows (so both solve one problem).
         assert violation(qp, p, x_ref[:8].reshape(4, 2), x_ref[8:]) <= 1e-9
         if np.linalg.norm(p.mean(axis=0) - np.array(params.target)) < 0.5:
             near_target += 1
-            # 1e-6 [m/s]: OSQP's eps 1e-7 over a Hessian with eigenvalues 1..16.
+            # 1e-6 [m/s]: OSQP's 5e-7 residual over a Hessian with eigenvalues 1..16.
             np.testing.assert_allclose(paper_log.u[k].ravel(), x_ref[:8], atol=1e-6)
     assert near_target >= 10
 
@@ -451,7 +452,8 @@ def test_bench_cvxpy_formulation_matches(which: str, paper_log: RunLog, params: 
         theirs = model.solve()
         assert theirs.status == "optimal"
         f_ours = objective(prm, ours.u, ours.slack)
-        # Same 1e-4 relative bound as against CLARABEL: both stop at OSQP eps 1e-7.
+        # Same 1e-4 relative bound as against CLARABEL: ours stops at an absolute 5e-7,
+        # cvxpy's OSQP at eps_abs = eps_rel = 1e-7.
         assert theirs.objective == pytest.approx(f_ours, rel=1e-4, abs=1e-12)
         # OSQP's stopping test allows eps_abs + eps_rel |A x| ~ 1e-7 (1 + 1e2) on the
         # CLF rows far from the target; cvxpy does not polish, so 2e-5 here.
