@@ -418,6 +418,13 @@ class CbfQp:
             self._edge_rhs = rhs
             self._lower[self.row_edges] = rhs
             self._lower_changed = True
+        elif any(rhs):
+            # Unchanged but non-zero: OSQP compares a new u against its scaled
+            # copy of l and can reject a u-only update as l > u (measured:
+            # ~9 % of repeated solves of one state with 1e-5 m/s right-hand
+            # sides), so l goes with it. Only the exact zeros of a projected
+            # ring are skipped.
+            self._lower_changed = True
         return np.array(lam).reshape(prm.num_obstacles, 7), h_s
 
     # ------------------------------------------------------------- solve
@@ -435,18 +442,15 @@ class CbfQp:
         """
         block, h_s = self._assemble(p)
         self.solves += 1
+        if not math.isfinite(float(self._upper.sum()) + float(self._A_flat.sum())):
+            # A non-finite state (NaN or inf in p) gives rows OSQP cannot take.
+            return self._rejected(block, h_s, "non-finite state")
         if self._solver is None:
             self._setup()
         elif not self._solver.update(self._A_flat.take(self._nz_flat),
                                      self._lower if self._lower_changed else None,
                                      self._upper):
-            # Bounds OSQP cannot take (NaN in p): nothing to solve.
-            self._lower_changed = True  # resend both bound vectors next time
-            self.failures += 1
-            return QpResult(u=np.zeros((4, 2)), slack=np.zeros(2),
-                            status="update rejected (not certified)", fallback=True,
-                            iterations=0, lambda_weights=block[:, :4],
-                            lambda_points=block[:, 4:6], h_obstacle=block[:, 6], h_shape=h_s)
+            return self._rejected(block, h_s, "update rejected")
         self._lower_changed = False
         solution = self._solver.solve()
         iterations = solution.iterations
@@ -474,6 +478,15 @@ class CbfQp:
         return QpResult(u=u, slack=slack, status=status, fallback=fallback,
                         iterations=iterations, lambda_weights=block[:, :4],
                         lambda_points=block[:, 4:6], h_obstacle=block[:, 6], h_shape=h_s)
+
+    def _rejected(self, block: np.ndarray, h_s: float, reason: str) -> QpResult:
+        """The counted fallback for a state OSQP was not given (or refused)."""
+        self._lower_changed = True  # resend both bound vectors next time
+        self.failures += 1
+        return QpResult(u=np.zeros((4, 2)), slack=np.zeros(2),
+                        status=f"{reason} (not certified)", fallback=True, iterations=0,
+                        lambda_weights=block[:, :4], lambda_points=block[:, 4:6],
+                        h_obstacle=block[:, 6], h_shape=h_s)
 
     def _setup(self) -> None:
         """Create the OSQP instance on the current state's data, so that its
@@ -506,7 +519,11 @@ class CbfQp:
         """
         status, x = solution.status_val, solution.x
         if status not in USABLE_STATUS:
-            return None
+            # An infeasibility verdict or an error: no iterate to start from,
+            # but the dual method needs none (and returns None if the rows
+            # really are infeasible).
+            self._signed = self._signed_rows()
+            return self._dual_active_set()
         if status == SOLVED and self._violation(x) <= FEASIBILITY_TOL:
             self._previous_active = solution.y  # the next step's first guess, if needed
             return x
@@ -591,7 +608,13 @@ class CbfQp:
             row = int(excess.argmax())
             violation = float(excess[row])
             if violation <= FEASIBILITY_TOL:
-                return x if self._violation(x) <= FEASIBILITY_TOL else None
+                # A posteriori KKT check: the working set, solved again from
+                # scratch, must be a KKT point (multiplier signs included)
+                # at this x.
+                verified = self._active_set(working)
+                if verified is None or np.abs(verified[0] - x).max() > FEASIBILITY_TOL:
+                    return None
+                return x
             n_p = G[row]
             added = 0.0  # the new row's multiplier
             while True:  # take the step that satisfies `row`, releasing rows on the way

@@ -68,10 +68,11 @@ class OsqpSession:
     def update(self, ax: np.ndarray, lower: np.ndarray | None, upper: np.ndarray | None) -> bool:
         """New values of A's nonzeros (CSC order) and bounds; None keeps a bound vector.
 
-        Returns False when OSQP rejected the bounds (l > u in some row, or
-        NaN), in which case it still holds the previous problem. The public
-        API prints OSQP's error and returns nothing, so there a rejection
-        goes unseen; the compiled path reports it.
+        Returns False when OSQP rejected the bounds (l > u in some row) or
+        the matrix (not quasi-definite, e.g. NaN values). Its data are then
+        partly updated, so the caller must resend everything before the
+        next solve. The public API prints OSQP's error and returns nothing,
+        so there a rejection goes unseen; the compiled path reports it.
         """
         inf = self._infinity
         if lower is not None:

@@ -26,6 +26,10 @@ guidance designed for; in the QP's relay phase (u at +-u_max every other
 period) it cannot build up and push a vehicle past u_max (at 6 kg of
 payload an unclipped z drove vehicle 4 to 1.6 m/s toward O1 and the
 rotors touched it).
+
+When the QP falls back to u = 0 the runner sends v_ref = 0 itself and does
+not call :meth:`VelocityIntegral.command`, so the documented fallback is
+hover and z holds its value over that period.
 """
 
 from __future__ import annotations

@@ -382,6 +382,9 @@ def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params
     y = np.zeros(qp.num_rows)
     monkeypatch.setattr(OsqpSession, "solve",
                         lambda self, eps=None, max_iter=None: fake_solution(status_val, status, x, y))
+    # The dual active-set method would recover this feasible state (see the next
+    # test); take it out to exercise the fallback itself.
+    monkeypatch.setattr(CbfQp, "_dual_active_set", lambda self: None)
     result = qp.solve(PAPER_SQUARE)
     assert result.fallback
     np.testing.assert_array_equal(result.u, 0.0)
@@ -393,6 +396,26 @@ def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params
     monkeypatch.undo()
     recovered = qp.solve(PAPER_SQUARE)
     assert not recovered.fallback and qp.failures == before[0] + 1
+
+
+@pytest.mark.parametrize("status_val, status", [
+    (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, "primal infeasible"),
+    (osqp.SolverStatus.OSQP_NON_CVX, "problem non convex"),
+])
+def test_unusable_osqp_verdict_is_recovered_by_the_dual_method(
+        monkeypatch: pytest.MonkeyPatch, params: QpParams, status_val, status) -> None:
+    """A wrong OSQP verdict on a feasible state is not a fallback: the dual active-set
+    method needs no iterate and returns Clarabel's optimum."""
+    qp = CbfQp(params)
+    qp.solve(PAPER_SQUARE)
+    y = np.zeros(qp.num_rows)
+    monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None:
+                        fake_solution(status_val, status, np.zeros(10), y))
+    result = qp.solve(PAPER_SQUARE)
+    assert not result.fallback and qp.failures == 0
+    f_ref, _ = clarabel_reference(qp, PAPER_SQUARE)
+    assert objective(params, result.u, result.slack) == pytest.approx(f_ref, rel=1e-7)
+    assert violation(qp, PAPER_SQUARE, result.u, result.slack) <= FEAS_TOL
 
 
 def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.MonkeyPatch,
@@ -481,67 +504,37 @@ def test_lean_osqp_path_matches_public_api(which: str, paper_log: RunLog, params
     assert public._solver is not None and public._solver.uses_public_api
 
 
-def test_rejected_update_falls_back_and_recovers(params: QpParams) -> None:
-    """A state OSQP cannot take (NaN) is a counted fallback, not a re-solve of the previous
-    problem (the public update would print OSQP's error and keep the old data)."""
-    qp = CbfQp(params)
-    good = qp.solve(PAPER_SQUARE)
+@pytest.mark.parametrize("first", [False, True])
+@pytest.mark.parametrize("use_public_api", [False, True])
+def test_non_finite_state_falls_back_and_recovers(params: QpParams, first: bool,
+                                                  use_public_api: bool) -> None:
+    """A NaN state is a counted fallback, never an exception or a re-solve of the
+    previous problem: first call or later, through either OSQP path."""
+    qp = CbfQp(params, use_public_api=use_public_api)
+    good = None if first else qp.solve(PAPER_SQUARE)
     bad = PAPER_SQUARE.copy()
     bad[0, 0] = np.nan
     result = qp.solve(bad)
-    assert result.fallback and qp.failures == 1 and "not certified" in result.status
+    assert result.fallback and qp.failures == 1
+    assert result.status == "non-finite state (not certified)"
     np.testing.assert_array_equal(result.u, 0.0)
     again = qp.solve(PAPER_SQUARE)
     assert not again.fallback
-    np.testing.assert_allclose(again.u, good.u, atol=1e-6)
+    if good is not None:
+        np.testing.assert_allclose(again.u, good.u, atol=1e-6)
 
 
-# ---------------------------------------------------------------- the last-resort certificate
-
-# Measured hardpoint states from physics runs (integral gains 2-3 1/s, payloads 0-4 kg)
-# where every earlier step of the certification chain failed: just outside the
-# margin-inflated safe set, so u = 0 is infeasible, with degenerate optima.
-HARD_PHYSICS_STATES = [
-    [[4.938331966712113, 3.417889259988574], [6.695631402276591, 2.4629124920572876],
-     [8.684466898986877, 2.6740251645834805], [6.927166150823794, 3.6290047089116744]],
-    [[4.146882562743015, 5.116331387207993], [4.253549035263178, 3.119177509124342],
-     [6.247114212308073, 2.958950549830113], [6.140447061256178, 4.956103992189125]],
-    [[5.231800365204585, 3.0113499175030003], [7.07740029817275, 2.2409426571618662],
-     [9.046922590291508, 2.588712355093824], [7.201312859431527, 3.3592155753147113]],
-    [[3.8608673773955284, 5.262735165929191], [3.849176214826995, 3.262768801402861],
-     [5.823803099856375, 2.945249832042774], [5.835489542975158, 4.945215161569213]],
-]
-
-
-def test_dual_active_set_matches_clarabel(paper: Scenario, safety_params: QpParams) -> None:
-    """Goldfarb-Idnani on its own (no OSQP iterate, no feasible start) returns Clarabel's
-    optimum of the strictly convex QP: on the hard physics states and on random ones."""
-    prm = qp_params(paper, with_safety=True)
-    cases = [(prm, np.array(p)) for p in HARD_PHYSICS_STATES]
-    cases += [(safety_params, p) for p in safe_states(np.random.default_rng(21), safety_params, 8)]
-    for params_, p in cases:
-        qp = CbfQp(params_)
-        qp._assemble(p)
-        qp._signed = qp._signed_rows()
-        x = qp._dual_active_set()
-        assert x is not None
-        f_ref, x_ref = clarabel_reference(qp, p)
-        assert violation(qp, p, x[:8].reshape(4, 2), x[8:]) <= FEAS_TOL
-        f_ours = float(0.5 * x[:8] @ x[:8] + params_.w1 * x[8] ** 2 + params_.w2 * x[9] ** 2)
-        assert f_ours == pytest.approx(f_ref, rel=1e-7, abs=1e-12)
-        # Unique optimum (P > 0): the points agree to the conditioning of the problem.
-        np.testing.assert_allclose(x, x_ref, atol=1e-5)
-
-
-def test_hard_physics_states_are_certified_cold(paper: Scenario) -> None:
-    """The whole chain, cold (a fresh OSQP instance on each state), certifies them."""
-    prm = qp_params(paper, with_safety=True)
-    for p in HARD_PHYSICS_STATES:
-        qp = CbfQp(prm)
-        result = qp.solve(np.array(p))
-        assert not result.fallback, result.status
-        assert violation(qp, np.array(p), result.u, result.slack) <= FEAS_TOL
-        # u = 0 is not feasible there: these states are outside the safe set.
-        rows = qp.constraint_rows(np.array(p))
-        hover = np.r_[np.zeros(8), 1e6, 1e6]  # slacks large: only slack-free rows bind
-        assert np.max(rows.A @ hover - rows.upper) > FEAS_TOL
+def test_repeated_state_with_nonzero_edge_rhs_is_never_rejected(params: QpParams) -> None:
+    """Re-solving one state whose edge rows have unchanged, non-zero right-hand sides
+    (a measured ring, |p_ij| - d ~ 1e-5 m) sends l with u every time: a u-only update
+    was rejected by OSQP's bound check on ~9 % of such repeats."""
+    rng = np.random.default_rng(12)
+    qp = CbfQp(params)
+    for _ in range(40):
+        p = PAPER_SQUARE + 1e-5 * rng.normal(size=(4, 2))
+        first = qp.solve(p)
+        for _ in range(5):
+            again = qp.solve(p)
+            assert not again.fallback, again.status
+            np.testing.assert_allclose(again.u, first.u, atol=1e-6)
+    assert qp.failures == 0

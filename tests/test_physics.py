@@ -13,9 +13,11 @@ import mujoco
 import numpy as np
 import pytest
 
+from controllers.cbf_qp import CbfQp
 from controllers.flight import FlightController
 from controllers.geometry import EDGES
 from controllers.vehicle import QuadrotorParams
+from mjsim.guidance import qp_params
 from mjsim.metrics import compute_metrics
 from mjsim.physics import PhysicsOptions, flight_gains, run_physics
 from mjsim.scenario import load_scenario
@@ -185,8 +187,11 @@ def test_default_and_paper_exact_run_the_qp_on_the_measured_state(with_safety: b
     scenario = load_scenario()
     log = run_physics(scenario, PhysicsOptions(duration=0.5, with_safety=with_safety))
     assert str(log.extra["guidance_input"]) == "measured"
-    np.testing.assert_array_equal(log.extra["reference"], log.p)
-    np.testing.assert_array_equal(log.p, log.extra["hardpoints"][..., :2])
+    # The QP's inputs were the measured hardpoints: a fresh QP re-solved on the logged
+    # hardpoint xy, in order, gives the logged outputs bit for bit.
+    qp = CbfQp(qp_params(scenario, with_safety))
+    for k in range(len(log.t)):
+        np.testing.assert_array_equal(qp.solve(log.extra["hardpoints"][k, :, :2]).u, log.u[k])
     # Independent re-integration of z from the logged u and hardpoint velocities.
     step = scenario.flight.velocity_integral_gain / scenario.guidance.control_rate
     limit, u_max = scenario.flight.velocity_integral_limit, scenario.guidance.u_max
@@ -295,3 +300,32 @@ def test_open_loop_replay_of_the_rotor_commands_reproduces_the_run() -> None:
     # And the commands matter: a perturbed replay diverges.
     _, perturbed = replay_seconds(scenario, ctrl * (1.0 + 1e-3))
     assert np.abs(perturbed - log.extra["final_qpos"]).max() > 1e-6
+
+
+def test_qp_fallback_in_the_measured_loop_sends_hover_and_holds_the_integral(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fallback step's velocity reference is exactly 0 (the documented hover input),
+    not 0 + z, and the integral resumes from where it was."""
+    from controllers.cbf_qp import QpResult
+
+    real_solve = CbfQp.solve
+    calls = {"n": 0}
+
+    def failing_at_150_to_154(self, p):
+        calls["n"] += 1
+        result = real_solve(self, p)
+        if 151 <= calls["n"] <= 155:  # samples 150..154
+            result = QpResult(u=np.zeros((4, 2)), slack=np.zeros(2), status="injected",
+                              fallback=True, iterations=0,
+                              lambda_weights=result.lambda_weights,
+                              lambda_points=result.lambda_points,
+                              h_obstacle=result.h_obstacle, h_shape=result.h_shape)
+        return result
+
+    monkeypatch.setattr(CbfQp, "solve", failing_at_150_to_154)
+    log = run_physics(load_scenario(), PhysicsOptions(duration=2.0, record_state=False))
+    assert np.flatnonzero(log.qp_fallback).tolist() == [150, 151, 152, 153, 154]
+    np.testing.assert_array_equal(log.extra["v_cmd"][150:155], 0.0)
+    # Before the gap the command carried a non-zero integral, after it resumes.
+    assert np.abs(log.extra["v_cmd"][149] - log.u[149]).max() > 0
+    assert np.abs(log.extra["v_cmd"][155] - log.u[155]).max() > 0
