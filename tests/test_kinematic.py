@@ -149,7 +149,7 @@ def test_other_scenarios_run_unchanged(tmp_path: Path, name: str, target: tuple[
 
 
 class FlakyQp(CbfQp):
-    """CbfQp whose OSQP reports "primal infeasible" on the given control steps."""
+    """CbfQp whose OSQP reports "primal infeasible", unrecoverably, on the given steps."""
 
     def __init__(self, params, fail_steps: set[int]) -> None:
         super().__init__(params)
@@ -163,6 +163,9 @@ class FlakyQp(CbfQp):
                               1, np.zeros(10), np.zeros(self.num_rows))
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: failed)
+            # The dual active-set method would recover the feasible state; the point
+            # here is how the runner reports a failure that nothing recovers.
+            mp.setattr(CbfQp, "_dual_active_set", lambda self: None)
             return super().solve(p)
 
 
