@@ -442,8 +442,7 @@ class CbfQp:
         """
         block, h_s = self._assemble(p)
         self.solves += 1
-        if not math.isfinite(float(self._upper.sum()) + float(self._A_flat.sum())):
-            # A non-finite state (NaN or inf in p) gives rows OSQP cannot take.
+        if not math.isfinite(float(p.sum())):  # NaN or inf: rows OSQP cannot take
             return self._rejected(block, h_s, "non-finite state")
         if self._solver is None:
             self._setup()

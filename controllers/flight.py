@@ -381,7 +381,6 @@ class FastFlightKernel:
         self.n_vehicles = n
         self.yaw_ref = yaw
         """Held heading per vehicle, shape (N,) [rad]."""
-        self._cos_yaw, self._sin_yaw = np.cos(yaw), np.sin(yaw)
         self._cot_tilt = 1.0 / math.tan(gains.max_tilt)
         self._mass = m
         self._gains = gains
@@ -392,7 +391,7 @@ class FastFlightKernel:
         e0 = _E.start
         a = np.zeros((n, _E.stop - e0, _STATE.stop))
         k_v = m * gains.velocity_gain
-        c, s = self._cos_yaw, self._sin_yaw
+        c, s = np.cos(yaw), np.sin(yaw)
         a[:, _FX - e0, _VEL] = -k_v * c
         a[:, _FX - e0, _VEL + 1] = -k_v * s
         a[:, _FY - e0, _VEL] = k_v * s
@@ -408,10 +407,11 @@ class FastFlightKernel:
                                                   ((y, c2), (x, -s2)), ((z, c2), (w, -s2)))):
             a[:, _QH - e0 + row, i] = ci
             a[:, _QH - e0 + row, j] = sj
-        self._a_blocks = np.zeros((a.shape[1], n, a.shape[2], n))
+        blocks = np.zeros((a.shape[1], n, a.shape[2], n))  # C order: A is a view of it
         for v in range(n):
-            self._a_blocks[:, v, :, v] = a[v]
-        self._a = self._a_blocks.reshape(a.shape[1] * n, a.shape[2] * n)
+            blocks[:, v, :, v] = a[v]
+        self._a = blocks.reshape(a.shape[1] * n, a.shape[2] * n)
+        self._a_flat = self._a.reshape(-1)
 
         # set_reference's map: inputs (v_x, v_y, z, a_x, a_y, 1) per vehicle ->
         # the five constant-column entries it writes, and where they go in A.
@@ -428,12 +428,9 @@ class FastFlightKernel:
         self._reference_inputs = np.zeros((n, 6))
         self._reference_inputs[:, 5] = 1.0
         rows = np.array([_FX, _FY, _GX, _GY, _FZ]) - e0
-        block_index = np.arange(self._a_blocks.size).reshape(self._a_blocks.shape)
-        self._reference_index = np.array([[block_index[r, v, _ONE, v] for r in rows]
-                                          for v in range(n)]).ravel()
-        self._a_flat = self._a.reshape(-1)
-        if not np.shares_memory(self._a_flat, self._a_blocks):
-            raise RuntimeError("FastFlightKernel: A must be a view of its blocks")
+        vehicles = np.arange(n)[:, None]
+        self._reference_index = np.ravel_multi_index(
+            (rows[None, :], vehicles, _ONE, vehicles), blocks.shape).ravel()
         feature, factor, table = _kernel_table(controller)
         t_max = controller.mixer.rotor_max_thrust
         self._feature_rows = np.array(feature)

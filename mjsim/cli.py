@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+from mjsim.runlog import ensure_writable_dir
 
 EXIT_OK, EXIT_INPUT, EXIT_UNSAFE, EXIT_STUCK, EXIT_UNSTABLE = 0, 2, 3, 4, 5
 
@@ -48,12 +49,9 @@ _non_negative_float = _number(0.0, strict=False)
 def writable_dir(path: Path, option: str = "--out") -> Path:
     """Create ``path`` if needed and prove it is writable, or raise InputError."""
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-"):
-            pass
+        return ensure_writable_dir(path)
     except OSError as err:
         raise InputError(f"{option}: cannot write to '{path}' ({err.strerror or err})") from None
-    return path
 
 
 def _scenario(args: argparse.Namespace, overrides: dict[str, Any] | None = None):

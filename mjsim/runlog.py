@@ -77,6 +77,15 @@ class RunLog:
         return cls(mode=meta["mode"], events=meta["events"], extra=arrays, **core)
 
 
+def ensure_writable_dir(path: Path) -> Path:
+    """Create ``path`` if needed and prove it is writable (a probe file);
+    raises OSError otherwise."""
+    path.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-"):
+        pass
+    return path
+
+
 def _file_mode() -> int:
     mask = os.umask(0)
     os.umask(mask)

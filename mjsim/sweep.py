@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mjsim.runlog import atomic_write_bytes, atomic_write_json
+from mjsim.runlog import atomic_write_bytes, atomic_write_json, ensure_writable_dir
 from mjsim.scenario import (
     COMPENSATION_MODES,
     Scenario,
@@ -722,9 +722,7 @@ def run_sweep(scenario: Scenario, out: Path, masses: Sequence[float],
                      for s in grid}
     out = Path(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".probe-"):
-            pass
+        ensure_writable_dir(out)
     except OSError as err:
         raise SweepInputError(f"--out: cannot write to '{out}' ({err.strerror or err})") from None
 
