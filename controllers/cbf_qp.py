@@ -27,10 +27,12 @@ CLF 1 4 dU_1/dt with U_1 = |p_cT|^2 / 2; CLF 2 dU_2/dt with
 U_2 = (|p_1c| - R)^2 / 2; obstacle rows -dh_m/dt with lambda* held fixed;
 vehicle rows -d|p_k,o|/dt.
 
-OSQP is set up once with a fixed sparsity pattern; every step only updates
-the matrix values and bounds and warm-starts from the previous solution
-(:class:`~controllers.osqp_session.OsqpSession`). An iterate is accepted
-only when certified: see :meth:`CbfQp.solve` and :meth:`CbfQp._certified`.
+Each step first re-solves the previous step's active set on the new rows
+(the hot start of :meth:`CbfQp.solve`), which certifies the exact optimum on
+almost every step at the control rate. When it does not, OSQP runs: set up
+once with a fixed sparsity pattern, each step updates the matrix values and
+bounds and warm-starts (:class:`~controllers.osqp_session.OsqpSession`),
+and an iterate is accepted only when certified (:meth:`CbfQp._certified`).
 """
 
 from __future__ import annotations
@@ -54,15 +56,17 @@ OSQP_SETTINGS = {
     "warm_starting": True,
     "verbose": False,
 }
-"""OSQP settings. The stopping test is absolute, 5e-7 on the primal and
-dual residuals, so a "solved" iterate meets every row to about that, under
-FEASIBILITY_TOL (a relative test would scale with |A x| ~ 1e2 on the CLF
-rows far from the target). Warm-started, most steps stop at the first or
-second check (every 10 iterations). The rest, LP-like states far from the
-target and about a fifth of a physics run's (vehicle rows, noisy states),
-are finished by the active-set steps of :meth:`CbfQp._certified` from
-OSQP's iterate, which is why ADMM is capped at 60 iterations rather than
-OSQP's default 4000 (measured on the paper's physics states: mean step
+"""OSQP settings, for the steps the hot start of :meth:`CbfQp.solve` does
+not certify (0.2 % of a physics run; every step with ``hot_start=False``).
+The stopping test is absolute, 5e-7 on the primal and dual residuals, so a
+"solved" iterate meets every row to about that, under FEASIBILITY_TOL (a
+relative test would scale with |A x| ~ 1e2 on the CLF rows far from the
+target). Warm-started, most steps stop at the first or second check (every
+10 iterations). The rest, LP-like states far from the target and about a
+fifth of a physics run's (vehicle rows, noisy states), are finished by the
+active-set steps of :meth:`CbfQp._certified` from OSQP's iterate, which is
+why ADMM is capped at 60 iterations rather than OSQP's default 4000
+(measured with OSQP on every step of the paper's physics states: mean step
 71 us against 85 us at a cap of 200). OSQP's own polishing is off: it
 regularizes the KKT system and misses bounds by ~1e-6 here."""
 
@@ -91,6 +95,9 @@ ACTIVE_SET_ITERATIONS = 20
 
 DUAL_ACTIVE_SET_ITERATIONS = 50
 """Cap on the rows the last-resort dual active-set method adds."""
+
+HOT_START_STATUS = "solved (active set, hot start)"
+"""QpResult.status of a step certified from the previous step's active set."""
 
 EDGE_RHS_FLUSH = 1e-12
 """Edge right-hand sides -k (|p_ij| - d) below this [m/s] are set to 0.
@@ -156,9 +163,11 @@ class QpResult:
     Attributes:
         u: Velocity input per UAV, shape (4, 2) [m/s]; zero after a fallback.
         slack: (zeta_1, zeta_2).
-        status: OSQP's status string ("solved", "primal infeasible", ...).
+        status: OSQP's status string ("solved", "primal infeasible", ...),
+            or HOT_START_STATUS when the previous step's active set,
+            re-solved on this step's rows, certified the optimum without OSQP.
         fallback: True when the solution was rejected and u = 0 was sent.
-        iterations: ADMM iterations.
+        iterations: ADMM iterations (0 on a hot start).
         lambda_weights: lambda*_m, (M, 4); lambda_points: (M, 2) [m].
         h_obstacle: h_lambda*_m = |p_lambda*,o| - R_o, (M,) [m], with the
             radii the QP used.
@@ -192,11 +201,13 @@ class ConstraintRows:
 def _solve_gram(gram: np.ndarray, b: np.ndarray) -> np.ndarray:
     """nu with gram nu = b for a symmetric positive semidefinite gram:
     Cholesky (LAPACK dposv) when it is positive definite, else least squares
-    (a rank-deficient, degenerate working set)."""
+    (a rank-deficient, degenerate working set). The callers' gram and b are
+    finite (rows of a finite state), so a successful factorization gives a
+    finite nu; their row checks would reject a non-finite one anyway."""
     if b.size == 0:
         return b.copy()
     _, nu, info = _dposv(gram, b)
-    if info == 0 and math.isfinite(float(nu.sum())):
+    if info == 0:
         return nu
     return np.linalg.lstsq(gram, b, rcond=None)[0]
 
@@ -209,9 +220,12 @@ class CbfQp:
         use_public_api: Drive OSQP through ``osqp.OSQP``'s public
             ``update``/``solve`` instead of the lean path of
             :class:`~controllers.osqp_session.OsqpSession` (same iterates).
+        hot_start: Try the previous step's active set first (see
+            :meth:`solve`); False runs OSQP on every step.
     """
 
-    def __init__(self, params: QpParams, use_public_api: bool = False) -> None:
+    def __init__(self, params: QpParams, use_public_api: bool = False,
+                 hot_start: bool = True) -> None:
         self.params = params
         m_obs = params.num_obstacles
         self._centers = np.array(params.obstacle_centers, dtype=float).reshape(-1, 2)
@@ -267,13 +281,22 @@ class CbfQp:
         self._obstacles = [(float(c[0]), float(c[1]), float(r))
                            for c, r in zip(self._centers, self._radii)]
         self._vehicle_obstacles = [(x, y, r + params.vehicle_radius) for x, y, r in self._obstacles]
-        self._A = np.zeros((self.num_rows, 10))
-        self._A_flat = self._A.reshape(-1)  # a view: writes land in _A
+        # Every row as an upper bound, G x <= h (the active-set methods'
+        # form): rows 0..m-1 are A x <= upper, the last 8 are -u <= u_max,
+        # the box's lower sides (the only two-sided inequality rows, and
+        # constant). A and upper are views of G's and h's leading rows, so
+        # assembly keeps both forms current.
+        self._G = np.zeros((self.num_rows + 8, 10))
+        self._h = np.full(self.num_rows + 8, np.inf)
+        self._A = self._G[: self.num_rows]
+        self._A_flat = self._A.reshape(-1)  # a view: writes land in _A and _G
+        self._upper = self._h[: self.num_rows]
         self._A[self.row_box, :8] = np.eye(8)
+        self._G[self.num_rows:, :8] = -np.eye(8)
+        self._h[self.num_rows:] = params.u_max
         self._A[self.row_clf_target, 8] = -1.0
         self._A[self.row_clf_circle, 9] = -1.0
         self._lower = np.full(self.num_rows, -np.inf)
-        self._upper = np.full(self.num_rows, np.inf)
         self._lower[self.row_box] = -params.u_max
         self._upper[self.row_box] = params.u_max
         self._has_lower = np.zeros(self.num_rows, dtype=bool)
@@ -283,13 +306,15 @@ class CbfQp:
         self._is_equality[self.row_edges] = True
         self._equality_rows = np.flatnonzero(self._is_equality).tolist()
         self._lower_only = np.flatnonzero(self._has_lower & ~self._is_equality)
-        self._signed: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 10)), np.zeros(0))
+        if not np.array_equal(self._lower_only, np.arange(self.num_rows)[self.row_box]):
+            raise AssertionError("G's lower rows must be the box rows")
         self._edge_rhs: list[float] = []
         self._lower_changed = False
         self._previous_active: np.ndarray | list[int] | None = None
         """The last certified solution's active set: OSQP's dual y, or the
         working set of :meth:`_active_set`."""
         self._use_public_api = use_public_api
+        self._hot_start = hot_start
 
         p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
         self._p_diag = p_diag
@@ -300,6 +325,7 @@ class CbfQp:
         self.failures = 0
         self.refinements = 0
         self.resetups = 0
+        self.hot_starts = 0
         self.solves = 0
 
     # ------------------------------------------------------------- assembly
@@ -432,18 +458,44 @@ class CbfQp:
     def solve(self, p: np.ndarray) -> QpResult:
         """Solve eq. (19) at positions p (4, 2) [m].
 
-        A solution is accepted only when it is certified (see
-        :meth:`_certified`): OSQP reports ``solved`` and it meets every row
-        to FEASIBILITY_TOL, or an active-set step finishes OSQP's iterate.
-        Otherwise OSQP is re-run at REFINE_EPS, then re-set-up on this state;
-        if that fails too, the documented fallback u = 0 is returned (hover:
-        Theorem 4's always-feasible input), ``fallback`` is set and
-        :attr:`failures` is incremented.
+        Hot start: at the control rate the optimal active set rarely
+        changes between steps, so the previous step's working set is first
+        re-solved on this step's rows by :meth:`_active_set` (a few
+        Cholesky solves of at most 10 rows). It returns only a KKT point,
+        which for this strictly convex QP is the unique optimum, exact to
+        rounding rather than to OSQP's tolerance. On the paper scenario
+        99.7 % of the kinematic run's steps and 99.8 % of the physics run's
+        end here (README, "How the QP is solved"); :attr:`hot_starts`
+        counts them.
+
+        Otherwise OSQP runs, warm-started, and its answer is accepted only
+        when it is certified (see :meth:`_certified`): OSQP reports
+        ``solved`` and it meets every row to FEASIBILITY_TOL, or an
+        active-set step finishes OSQP's iterate. Otherwise OSQP is re-run
+        at REFINE_EPS, then re-set-up on this state; if that fails too, the
+        documented fallback u = 0 is returned (hover: Theorem 4's
+        always-feasible input), ``fallback`` is set and :attr:`failures` is
+        incremented.
         """
         block, h_s = self._assemble(p)
         self.solves += 1
         if not math.isfinite(float(p.sum())):  # NaN or inf: rows OSQP cannot take
             return self._rejected(block, h_s, "non-finite state")
+        if self._hot_start and self._previous_active is not None:
+            previous = self._previous_active
+            if isinstance(previous, np.ndarray):  # OSQP's dual of the last solve
+                previous = self._active_from_dual(previous)
+            try:
+                refined = self._active_set(previous)
+            except np.linalg.LinAlgError:
+                refined = None
+            if refined is not None:
+                x, self._previous_active = refined
+                self.hot_starts += 1
+                return QpResult(u=x[:8].reshape(4, 2), slack=x[8:10], status=HOT_START_STATUS,
+                                fallback=False, iterations=0, lambda_weights=block[:, :4],
+                                lambda_points=block[:, 4:6], h_obstacle=block[:, 6],
+                                h_shape=h_s)
         if self._solver is None:
             self._setup()
         elif not self._solver.update(self._A_flat.take(self._nz_flat),
@@ -521,7 +573,6 @@ class CbfQp:
             # An infeasibility verdict or an error: no iterate to start from,
             # but the dual method needs none (and returns None if the rows
             # really are infeasible).
-            self._signed = self._signed_rows()
             return self._dual_active_set()
         if status == SOLVED and self._violation(x) <= FEASIBILITY_TOL:
             self._previous_active = solution.y  # the next step's first guess, if needed
@@ -529,7 +580,6 @@ class CbfQp:
         y = solution.y
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             return None
-        self._signed = self._signed_rows()
         guesses = [self._active_from_dual(y), self._active_from_primal(x)]
         if self._previous_active is not None:
             previous = self._previous_active
@@ -546,17 +596,8 @@ class CbfQp:
         except np.linalg.LinAlgError:  # numerically singular working set: not certified
             return None
 
-    def _signed_rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every row as upper bounds G x <= h, shape (m + b, 10) and (m + b,):
-        rows 0..m-1 are A x <= upper, rows m.. are -A x <= -lower for the b
-        two-sided inequality rows (the box). An equality row is its upper
-        copy with a multiplier of free sign."""
-        lower_rows = self._lower_only
-        return (np.concatenate((self._A, -self._A[lower_rows])),
-                np.concatenate((self._upper, -self._lower[lower_rows])))
-
     def _active_from_dual(self, y: np.ndarray) -> list[int]:
-        """Working set (rows of :meth:`_signed_rows`) from OSQP's dual y:
+        """Working set (rows of G x <= h, see ``__init__``) from OSQP's dual y:
         the equality rows, then y > ACTIVE_TOL at the upper bound and
         y < -ACTIVE_TOL at the lower one."""
         upper = np.flatnonzero((y > ACTIVE_TOL) & ~self._is_equality)
@@ -592,7 +633,7 @@ class CbfQp:
         working rows whose multiplier would turn negative, until every row
         holds. Returns the optimum, or None (infeasible, or the cap).
         """
-        G, h = self._signed
+        G, h = self._G, self._h
         p_inv = self._p_inv
         eq = self._equality_rows
         n_eq = len(eq)
@@ -645,9 +686,10 @@ class CbfQp:
     def _active_set(self, working: list[int]) -> tuple[np.ndarray, list[int]] | None:
         """Primal-dual active-set iterations from a guessed working set.
 
-        On the signed rows G x <= h of :meth:`_signed_rows` (set by the
-        caller), each iteration solves min 1/2 x^T P x with the working rows
-        held at equality: x = P^-1 G_W^T nu with (G_W P^-1 G_W^T) nu = h_W,
+        On the rows as upper bounds, G x <= h (see ``__init__``; an equality
+        row is its upper copy with a multiplier of free sign), each
+        iteration solves min 1/2 x^T P x with the working rows held at
+        equality: x = P^-1 G_W^T nu with (G_W P^-1 G_W^T) nu = h_W,
         multipliers lambda = -nu. An inequality row with lambda < 0 (nu > 0)
         is released; else the most violated row is added; else x is returned
         with the final working set if it is a KKT point of this strictly
@@ -656,29 +698,27 @@ class CbfQp:
         stationarity exact by construction. None after ACTIVE_SET_ITERATIONS
         or when the working set cannot be solved accurately.
         """
-        G, h = self._signed
+        G, h = self._G, self._h
         p_inv = self._p_inv
         n_eq = len(self._equality_rows)
         working = list(working)
         for _ in range(ACTIVE_SET_ITERATIONS):
             a = G.take(working, axis=0)
-            b = h.take(working)
             a_pinv = a * p_inv
-            nu = _solve_gram(a_pinv @ a.T, b)
-            x = nu @ a_pinv
+            nu = _solve_gram(a_pinv @ a.T, h.take(working))
             multipliers = nu.tolist()
-            scale = ACTIVE_TOL * (1.0 + max(map(abs, multipliers), default=0.0))
-            worst, release = scale, -1
-            for position in range(n_eq, len(multipliers)):
-                if multipliers[position] > worst:
-                    worst, release = multipliers[position], position
-            if release >= 0:
-                del working[release]
-                continue
-            excess = G @ x - h
+            inequality = multipliers[n_eq:]
+            if inequality:
+                worst = max(inequality)
+                if worst > ACTIVE_TOL * (1.0 + max(map(abs, multipliers))):
+                    del working[n_eq + inequality.index(worst)]
+                    continue
+            x = nu @ a_pinv
+            excess = G @ x
+            excess -= h
             row = int(excess.argmax())
             if excess[row] <= FEASIBILITY_TOL:
-                held = float(np.abs(a @ x - b).max(initial=0.0))
+                held = max(map(abs, excess.take(working).tolist()), default=0.0)
                 return (x, working) if held <= FEASIBILITY_TOL else None
             if row in working:  # a working row not held: the solve was inaccurate
                 return None

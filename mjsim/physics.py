@@ -35,7 +35,8 @@ from mjsim.scenario import Scenario
 FEEDFORWARD_WINDOW = 5
 """Control periods over which the reference velocity is averaged (50 ms)."""
 
-_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_INERTIA,
+_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+             mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_INERTIA,
              mujoco.mjtWarning.mjWARN_CNSTRFULL, mujoco.mjtWarning.mjWARN_CONTACTFULL)
 _WARNING_INDEX = np.array([int(w) for w in _WARNINGS])
 
@@ -97,7 +98,8 @@ class Plant:
 
     def refresh_kinematics(self) -> None:
         """Positions and com-based velocities of the current qpos, qvel
-        (mj_step leaves those of the state before its integration)."""
+        (mj_step leaves those of the state before its integration). The
+        runner gets them from mj_step1 instead, at no extra cost."""
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)
         mujoco.mj_comVel(self.model, self.data)
@@ -200,14 +202,20 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     reference = plant.hardpoints()[:, :2].copy()
     u = np.zeros((4, 2))
     history: deque[np.ndarray] = deque(maxlen=FEEDFORWARD_WINDOW + 1)
+    mj_step, mj_step2 = mujoco.mj_step, mujoco.mj_step2
 
+    # Each control period starts inside a physics step: mj_step1 (position
+    # and velocity stages: kinematics, collisions, com velocities) of the
+    # current state, then the QP and the first rotor command, then mj_step2
+    # (actuation, acceleration, integration). MuJoCo documents the split for
+    # the Euler and implicit integrators; the trajectory is bit for bit that
+    # of mj_step (tests/test_physics.py), and the hardpoints read between
+    # the two halves are those of the current state, not of the previous one
+    # (which is what mj_step leaves), without a separate kinematics pass.
     start = time.perf_counter()
     n = samples
+    mujoco.mj_step1(model, data)
     for k in range(samples):
-        # mj_step leaves positions and com velocities of the state before its
-        # integration; bring them up to the current qpos, qvel before anything
-        # reads them.
-        plant.refresh_kinematics()
         hard = hard_log[k]
         hard[:] = plant.hardpoints()
         measured = hard[:, :2]  # a view into the log; nothing below writes it
@@ -247,6 +255,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         kernel.set_reference(v_cmd, z_ref)
         if flight_step is None:
             flight_step = kernel.bind(qpos, qvel, qpos_rows, qvel_rows)
+        finish_step = mj_step2
         for _ in range(substeps):
             thrusts, clipped = flight_step()
             rotor_ctrl[:] = thrusts
@@ -254,11 +263,13 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             if record_ctrl:
                 ctrl_log[step] = data.ctrl
                 step += 1
-            mujoco.mj_step(model, data)
-            if data.ncon:
+            finish_step(model, data)  # the first substep finishes the period's mj_step1
+            finish_step = mj_step
+            if data.ncon:  # contacts of the state the step started from, as with mj_step
                 contact_events += _new_contacts(data, obstacle_geoms, moving_geoms, touching)
             elif touching:
                 touching.clear()
+        mujoco.mj_step1(model, data)  # the next period's first half (checks qpos, qvel)
         problems = plant.warnings()
         if problems or not math.isfinite(qpos.sum()):  # NaN and inf propagate into the sum
             unstable = True

@@ -13,10 +13,11 @@ import numpy as np
 import osqp
 import pytest
 
-from controllers.cbf_qp import EDGE_RHS_FLUSH, CbfQp, QpParams
+from controllers.cbf_qp import EDGE_RHS_FLUSH, HOT_START_STATUS, CbfQp, QpParams
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
 from controllers.osqp_session import OsqpSession, OsqpSolution
 from mjsim.guidance import qp_params
+from mjsim.kinematic import run_kinematic
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
@@ -338,6 +339,49 @@ def test_objective_matches_clarabel_on_the_paper_run(paper_log: RunLog, params: 
     assert near_target >= 10
 
 
+@pytest.mark.parametrize("with_safety", [False, True])
+def test_hot_start_gives_the_optimum_of_every_step(with_safety: bool, paper: Scenario,
+                                                   paper_log: RunLog) -> None:
+    """Consecutive states of the paper run (with the [safety] rows: of its kinematic
+    twin, 15 s): the previous step's active set, re-solved, certifies nearly every step
+    without OSQP, and what it returns is the optimum: Clarabel's objective to 1e-9 (the
+    hot path is exact to rounding, OSQP to 5e-7) and OSQP's (hot_start=False) to 1e-5."""
+    prm = qp_params(paper, with_safety)
+    states = (run_kinematic(paper, duration=15.0, with_safety=True).p if with_safety
+              else paper_log.p[:1500])
+    hot, osqp_only = CbfQp(prm), CbfQp(prm, hot_start=False)
+    checked = 0
+    for k, p in enumerate(states):
+        a, b = hot.solve(p), osqp_only.solve(p)
+        assert not a.fallback and not b.fallback
+        assert violation(hot, p, a.u, a.slack) <= FEAS_TOL
+        f_a, f_b = objective(prm, a.u, a.slack), objective(prm, b.u, b.slack)
+        assert f_a == pytest.approx(f_b, rel=1e-5, abs=1e-10), k
+        if a.status == HOT_START_STATUS and k % 100 == 0:
+            f_ref, _ = clarabel_reference(hot, p)
+            assert f_a == pytest.approx(f_ref, rel=1e-9, abs=1e-12), k
+            checked += 1
+    assert hot.hot_starts >= 0.9 * len(states) and osqp_only.hot_starts == 0
+    assert checked >= 10
+
+
+def test_hot_start_that_fails_hands_over_to_osqp(params: QpParams,
+                                                 safety_params: QpParams) -> None:
+    """Unrelated states in a row: a stale working set must not be accepted. Some steps
+    go to OSQP, and every answer equals a cold solver's (hot_start=False, fresh)."""
+    for prm in (params, safety_params):
+        qp = CbfQp(prm)
+        states = safe_states(np.random.default_rng(23), prm, 40)
+        for p in states:
+            result = qp.solve(p)
+            reference = CbfQp(prm, hot_start=False).solve(p)
+            assert not result.fallback and not reference.fallback
+            assert violation(qp, p, result.u, result.slack) <= FEAS_TOL
+            assert objective(prm, result.u, result.slack) == pytest.approx(
+                objective(prm, reference.u, reference.slack), rel=1e-5, abs=1e-10)
+        assert 0 < qp.hot_starts < len(states) - 1
+
+
 # ---------------------------------------------------------------- Theorem 4 and fallback
 
 
@@ -376,7 +420,7 @@ def fake_solution(status_val: osqp.SolverStatus, status: str, x: np.ndarray,
 ])
 def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params: QpParams,
                                          status_val, status, x) -> None:
-    qp = CbfQp(params)
+    qp = CbfQp(params, hot_start=False)  # OSQP on every solve: the path under test
     qp.solve(PAPER_SQUARE)  # a real solve first: OSQP is set up and warm
     before = (qp.failures, qp.refinements, qp.resetups, qp.solves)
     y = np.zeros(qp.num_rows)
@@ -406,7 +450,7 @@ def test_unusable_osqp_verdict_is_recovered_by_the_dual_method(
         monkeypatch: pytest.MonkeyPatch, params: QpParams, status_val, status) -> None:
     """A wrong OSQP verdict on a feasible state is not a fallback: the dual active-set
     method needs no iterate and returns Clarabel's optimum."""
-    qp = CbfQp(params)
+    qp = CbfQp(params, hot_start=False)
     qp.solve(PAPER_SQUARE)
     y = np.zeros(qp.num_rows)
     monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None:
@@ -422,7 +466,7 @@ def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.
                                                             params: QpParams) -> None:
     """OSQP says "solved" but x violates the rows: the result is either the fallback or a
     point that meets every row (the polish step may recover one); never the garbage."""
-    qp = CbfQp(params)
+    qp = CbfQp(params, hot_start=False)
     qp.solve(PAPER_SQUARE)
     garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
     monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: fake_solution(
@@ -437,7 +481,7 @@ def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.
 
 def test_refinement_recovers_a_single_failed_solve(monkeypatch: pytest.MonkeyPatch,
                                                    params: QpParams) -> None:
-    qp = CbfQp(params)
+    qp = CbfQp(params, hot_start=False)
     qp.solve(PAPER_SQUARE)
     real_solve = OsqpSession.solve
     calls = {"n": 0}
@@ -494,7 +538,8 @@ def test_lean_osqp_path_matches_public_api(which: str, paper_log: RunLog, params
     prm = params if which == "plain" else safety_params
     states = paper_log.p[::25] if which == "plain" else safe_states(
         np.random.default_rng(11), prm, 60)
-    lean, public = CbfQp(prm), CbfQp(prm, use_public_api=True)
+    lean = CbfQp(prm, hot_start=False)
+    public = CbfQp(prm, use_public_api=True, hot_start=False)
     for p in states:
         a, b = lean.solve(p), public.solve(p)
         np.testing.assert_array_equal(a.u, b.u)
@@ -529,7 +574,7 @@ def test_repeated_state_with_nonzero_edge_rhs_is_never_rejected(params: QpParams
     (a measured ring, |p_ij| - d ~ 1e-5 m) sends l with u every time: a u-only update
     was rejected by OSQP's bound check on ~9 % of such repeats."""
     rng = np.random.default_rng(12)
-    qp = CbfQp(params)
+    qp = CbfQp(params, hot_start=False)
     for _ in range(40):
         p = PAPER_SQUARE + 1e-5 * rng.normal(size=(4, 2))
         first = qp.solve(p)

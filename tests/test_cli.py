@@ -125,7 +125,7 @@ class _FailingSolver:
 
 def test_injected_solver_failure_is_counted_logged_and_falls_back(tmp_path: Path) -> None:
     scenario = load_scenario().with_overrides(**{"sim.duration": 0.5})
-    qp = CbfQp(qp_params(scenario, with_safety=False))
+    qp = CbfQp(qp_params(scenario, with_safety=False), hot_start=False)  # OSQP every step
     qp.solve(scenario.formation.array)  # create the OSQP instance
     qp._solver = _FailingSolver(qp._solver)
     qp._setup = lambda: None  # keep the broken solver through the recovery steps
@@ -201,23 +201,27 @@ def test_instability_stops_the_run_with_a_message_and_a_partial_log(tmp_path: Pa
     from mjsim.cli import EXIT_UNSTABLE
     from mjsim.runlog import RunLog
 
-    real_step = mujoco.mj_step
     calls = {"n": 0}
 
-    def diverging_step(model, data, *args):
-        real_step(model, data, *args)
-        calls["n"] += 1
-        if calls["n"] == 1500:
-            data.qpos[0] = np.nan
+    def diverging(real_step):
+        def step(model, data, *args):
+            real_step(model, data, *args)
+            calls["n"] += 1
+            if calls["n"] == 1500:
+                data.qpos[0] = np.nan
+        return step
 
-    monkeypatch.setattr(mjsim.physics.mujoco, "mj_step", diverging_step)
+    # The runner finishes each period's first step with mj_step2, the rest with mj_step.
+    for name in ("mj_step", "mj_step2"):
+        monkeypatch.setattr(mjsim.physics.mujoco, name, diverging(getattr(mujoco, name)))
     code = main(["fly", "--out", str(tmp_path / "out"), "--duration", "5"])
     out = capsys.readouterr().out
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     log = RunLog.load(tmp_path / "out" / "log.npz")
     assert code == EXIT_UNSTABLE
     assert metrics["unstable"] is True
-    assert "simulation unstable" in out and "non-finite state" in out
+    # MuJoCo's own position check (in the next mj_step1) catches the NaN and resets.
+    assert "simulation unstable" in out and "mjWARN_BADQPOS" in out
     # Partial: samples up to the last good one (t = 1.49 s), all finite.
     assert log.t[-1] == pytest.approx(1.49)
     assert np.all(np.isfinite(log.extra["qpos"]))

@@ -152,7 +152,7 @@ class FlakyQp(CbfQp):
     """CbfQp whose OSQP reports "primal infeasible", unrecoverably, on the given steps."""
 
     def __init__(self, params, fail_steps: set[int]) -> None:
-        super().__init__(params)
+        super().__init__(params, hot_start=False)  # OSQP on every step: where it fails
         self.fail_steps, self.step = fail_steps, 0
 
     def solve(self, p: np.ndarray):

@@ -236,7 +236,8 @@ def test_paper_full_run_meets_every_invariant() -> None:
 def test_hardpoint_velocity_matches_rigid_body_formula_and_finite_differences() -> None:
     """Plant.hardpoint_velocities (mj_objectVelocity on cvel) against v_com + (R w_body) x r
     from the free joints, and against a central difference of the site positions along
-    qvel, after steps (so that refresh_kinematics' role is exercised)."""
+    qvel, after steps (so that refresh_kinematics' role is exercised); and the runner's
+    reading after mj_step1 gives the same values."""
     from mjsim.physics import Plant
 
     scenario = load_scenario()
@@ -268,6 +269,15 @@ def test_hardpoint_velocity_matches_rigid_body_formula_and_finite_differences() 
         positions.append(probe.site_xpos[ids.hardpoint_sites].copy())
     np.testing.assert_allclose(measured, (positions[0] - positions[1]) / (2 * h), atol=1e-7)
 
+    # The runner reads them between mj_step1 and mj_step2 instead: the same numbers.
+    for _ in range(2):
+        mujoco.mj_step(model, data)
+    plant.refresh_kinematics()
+    hardpoints, measured = plant.hardpoints().copy(), plant.hardpoint_velocities()
+    mujoco.mj_step1(model, data)
+    np.testing.assert_array_equal(plant.hardpoints(), hardpoints)
+    np.testing.assert_array_equal(plant.hardpoint_velocities(), measured)
+
 
 def test_reference_realization_integrates_the_kinematic_model_and_is_tracked() -> None:
     """guidance_input = "reference": the QP's input r obeys r_k+1 = r_k + T u_k up to the
@@ -287,7 +297,9 @@ def test_reference_realization_integrates_the_kinematic_model_and_is_tracked() -
 def test_open_loop_replay_of_the_rotor_commands_reproduces_the_run() -> None:
     """Replaying the logged data.ctrl open loop on a fresh plant gives bit for bit the
     closed-loop run's final state: nothing but the rotor actuators drove the vehicles
-    (no xfrc_applied, mocap or state writes), and it is the bench's bare loop."""
+    (no xfrc_applied, mocap or state writes), and it is the bench's bare loop. The
+    replay calls mj_step only, the run splits each period's first step into mj_step1 and
+    mj_step2, so this also checks that the split changes nothing."""
     from mjsim.bench import replay_seconds
 
     scenario = load_scenario()
