@@ -315,6 +315,8 @@ class CbfQp:
         working set of :meth:`_active_set`."""
         self._use_public_api = use_public_api
         self._hot_start = hot_start
+        self._previous_tried = False
+        """True while the current step's hot start has failed with _previous_active."""
 
         p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
         self._p_diag = p_diag
@@ -460,8 +462,8 @@ class CbfQp:
 
         Hot start: at the control rate the optimal active set rarely
         changes between steps, so the previous step's working set is first
-        re-solved on this step's rows by :meth:`_active_set` (a few
-        Cholesky solves of at most 10 rows). It returns only a KKT point,
+        re-solved on this step's rows by :meth:`_active_set` (usually one
+        Cholesky solve of the working rows' Gram matrix). It returns only a KKT point,
         which for this strictly convex QP is the unique optimum, exact to
         rounding rather than to OSQP's tolerance. On the paper scenario
         99.7 % of the kinematic run's steps and 99.8 % of the physics run's
@@ -481,6 +483,7 @@ class CbfQp:
         self.solves += 1
         if not math.isfinite(float(p.sum())):  # NaN or inf: rows OSQP cannot take
             return self._rejected(block, h_s, "non-finite state")
+        self._previous_tried = False
         if self._hot_start and self._previous_active is not None:
             previous = self._previous_active
             if isinstance(previous, np.ndarray):  # OSQP's dual of the last solve
@@ -489,6 +492,8 @@ class CbfQp:
                 refined = self._active_set(previous)
             except np.linalg.LinAlgError:
                 refined = None
+            # Failed on these rows; _certified need not try it again.
+            self._previous_tried = refined is None
             if refined is not None:
                 x, self._previous_active = refined
                 self.hot_starts += 1
@@ -564,9 +569,10 @@ class CbfQp:
         OSQP's iterate is taken when OSQP reports ``solved`` and it meets
         every row to FEASIBILITY_TOL (the common case; a non-finite iterate
         fails that test too). Otherwise :meth:`_active_set`, which returns
-        only KKT points, is seeded with the previous step's active set, then
-        with the active set guessed from OSQP's dual and from its primal
-        iterate; last, :meth:`_dual_active_set` solves from scratch.
+        only KKT points, is seeded with the previous step's active set
+        (unless the hot start just failed with it on these rows), then with
+        the active set guessed from OSQP's dual and from its primal iterate;
+        last, :meth:`_dual_active_set` solves from scratch.
         """
         status, x = solution.status_val, solution.x
         if status not in USABLE_STATUS:
@@ -581,7 +587,7 @@ class CbfQp:
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             return None
         guesses = [self._active_from_dual(y), self._active_from_primal(x)]
-        if self._previous_active is not None:
+        if self._previous_active is not None and not self._previous_tried:
             previous = self._previous_active
             if isinstance(previous, np.ndarray):  # OSQP's dual of the last solve
                 previous = self._active_from_dual(previous)

@@ -442,6 +442,32 @@ def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params
     assert not recovered.fallback and qp.failures == before[0] + 1
 
 
+def test_default_chain_falls_back_when_hot_start_and_osqp_both_fail(
+        monkeypatch: pytest.MonkeyPatch, params: QpParams) -> None:
+    """With the hot start on (the default), a step it cannot certify goes to OSQP; when
+    OSQP and every certificate fail too, the step is the counted u = 0 fallback. Steps
+    the hot start does certify never see the broken OSQP."""
+    qp = CbfQp(params)
+    qp.solve(PAPER_SQUARE)
+    monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: fake_solution(
+        osqp.SolverStatus.OSQP_MAX_ITER_REACHED, "maximum iterations reached",
+        np.full(10, np.nan), np.full(qp.num_rows, np.nan)))
+    monkeypatch.setattr(CbfQp, "_dual_active_set", lambda self: None)
+    fallbacks = 0
+    for p in safe_states(np.random.default_rng(29), params, 30):
+        before = qp.failures
+        result = qp.solve(p)
+        if result.status == HOT_START_STATUS:
+            assert not result.fallback and qp.failures == before
+            assert violation(qp, p, result.u, result.slack) <= FEAS_TOL
+        else:
+            assert result.fallback and qp.failures == before + 1
+            np.testing.assert_array_equal(result.u, 0.0)
+            assert "not certified" in result.status
+            fallbacks += 1
+    assert fallbacks >= 1 and qp.failures == fallbacks  # 2 of these 30 states
+
+
 @pytest.mark.parametrize("status_val, status", [
     (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, "primal infeasible"),
     (osqp.SolverStatus.OSQP_NON_CVX, "problem non convex"),

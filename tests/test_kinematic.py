@@ -329,6 +329,17 @@ def test_random_scenarios_stay_safe_and_report_fallbacks(mapping: dict[str, Any]
         assert clear.min() >= -BARRIER_TOL
 
 
+def test_fallback_1_is_certified_on_the_osqp_path() -> None:
+    """FALLBACK_1 was an OSQP + certification regression; with the hot start on, that
+    step no longer reaches OSQP, so the regression is also run with OSQP on every step."""
+    mapping = {**FALLBACK_1, "guidance": {**FALLBACK_1["guidance"], "control_rate": PROPERTY_RATE}}
+    s = parse_scenario(mapping)
+    qp = CbfQp(qp_params(s, with_safety=False), hot_start=False)
+    log = run_kinematic(s, duration=PROPERTY_DURATION, qp=qp)
+    assert qp.failures == log.qp_failures == 0 and qp.hot_starts == 0
+    assert log.h_obstacle.min() >= -BARRIER_TOL
+
+
 @pytest.mark.parametrize("mapping", [TOUCHING_PAIR, CHATTER_1, CHATTER_2],
                          ids=["touching_pair", "chatter_1", "chatter_2"])
 def test_zero_order_hold_at_100hz_leaks_where_500hz_does_not(mapping: dict[str, Any]) -> None:

@@ -269,14 +269,19 @@ def test_hardpoint_velocity_matches_rigid_body_formula_and_finite_differences() 
         positions.append(probe.site_xpos[ids.hardpoint_sites].copy())
     np.testing.assert_allclose(measured, (positions[0] - positions[1]) / (2 * h), atol=1e-7)
 
-    # The runner reads them between mj_step1 and mj_step2 instead: the same numbers.
+    # The runner reads them between mj_step1 and mj_step2 instead. After mj_step they
+    # are one step stale; mj_step1 must bring them to the current state, exactly as
+    # the explicit refresh does on a copy.
     for _ in range(2):
         mujoco.mj_step(model, data)
-    plant.refresh_kinematics()
-    hardpoints, measured = plant.hardpoints().copy(), plant.hardpoint_velocities()
+    fresh = Plant(scenario, scenario.payload.mass)
+    fresh.data.qpos[:], fresh.data.qvel[:] = data.qpos, data.qvel
+    fresh.refresh_kinematics()
+    current = fresh.hardpoints().copy(), fresh.hardpoint_velocities()
+    assert np.abs(plant.hardpoints() - current[0]).max() > 1e-6  # stale after mj_step
     mujoco.mj_step1(model, data)
-    np.testing.assert_array_equal(plant.hardpoints(), hardpoints)
-    np.testing.assert_array_equal(plant.hardpoint_velocities(), measured)
+    np.testing.assert_array_equal(plant.hardpoints(), current[0])
+    np.testing.assert_array_equal(plant.hardpoint_velocities(), current[1])
 
 
 def test_reference_realization_integrates_the_kinematic_model_and_is_tracked() -> None:

@@ -197,17 +197,12 @@ def test_replay_state_and_annotations_come_from_the_log(fly_dir: Path, paper: Sc
         replay = Replay.load(fly_dir)
     log = replay.log
     data = mujoco.MjData(replay.model)
-    dt = replay.model.opt.timestep
     for k in range(len(log.t)):
         replay.set_state(data, k)
-        err = np.linalg.norm(data.site_xpos[replay.ids.hardpoint_sites]
-                             - log.extra["hardpoints"][k], axis=1)
-        # The runner reads hardpoints (and velocities) after mj_step, whose
-        # kinematics belong to the state one physics step before the logged
-        # qpos: allow that step's travel, |v| dt, plus a dt^2 / 2 for up to
-        # 100 m/s^2 of acceleration.
-        allowed = np.linalg.norm(log.extra["velocity"][k], axis=1) * dt + 50 * dt ** 2
-        assert np.all(err <= allowed), (k, err, allowed)
+        # The runner reads the hardpoints after mj_step1 of the logged state, so
+        # the replayed kinematics of the logged qpos give them back exactly.
+        np.testing.assert_array_equal(data.site_xpos[replay.ids.hardpoint_sites],
+                                      log.extra["hardpoints"][k], err_msg=str(k))
 
     k = len(log.t) // 2
     ann = replay.annotations(k, trail_seconds=0.3)
