@@ -5,6 +5,8 @@
 * Physics: the whole physics run (no video) vs bare ``mj_step`` on the same
   compiled model for the same number of steps, replaying the run's rotor
   commands open loop (:func:`replay_seconds`), so both visit the same states.
+* How many QP steps the hot start certified (``*_qp_hot_starts`` of
+  ``*_qp_solves``), in the kinematic run and the recorded physics run.
 """
 
 from __future__ import annotations
@@ -16,7 +18,9 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from controllers.cbf_qp import CbfQp
 from mjsim.bench_qp import bench_qp
+from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
 from mjsim.physics import PhysicsOptions, Plant, run_physics
 from mjsim.runlog import atomic_write_json
@@ -51,16 +55,21 @@ def replay_seconds(scenario: Scenario, ctrl: np.ndarray) -> tuple[float, np.ndar
 def run_bench(scenario: Scenario, out: Path, physics: bool = True) -> dict[str, Any]:
     """Write ``out/bench.json`` and print it."""
     start = time.perf_counter()
-    kinematic = run_kinematic(scenario)
+    kinematic_qp = CbfQp(qp_params(scenario, with_safety=False))
+    kinematic = run_kinematic(scenario, qp=kinematic_qp)
     results: dict[str, Any] = {"scenario": scenario.name,
-                               "kinematic_run_wall_s": time.perf_counter() - start}
+                               "kinematic_run_wall_s": time.perf_counter() - start,
+                               "kinematic_qp_hot_starts": kinematic_qp.hot_starts,
+                               "kinematic_qp_solves": kinematic_qp.solves}
     results.update(bench_qp(kinematic.p, scenario))
     if physics:
         # One untimed run records data.ctrl at every step; then PHYSICS_REPEATS
         # interleaved pairs (closed-loop run, open-loop replay of those
         # commands), each pair back to back so that both see the same
         # machine load. Medians are reported, with every sample.
-        recorded = run_physics(scenario, PhysicsOptions(record_state=False, record_ctrl=True))
+        physics_qp = CbfQp(qp_params(scenario, with_safety=True))
+        recorded = run_physics(scenario, PhysicsOptions(record_state=False, record_ctrl=True),
+                               qp=physics_qp)
         ctrl = recorded.extra["ctrl"]
         runs, bares, diffs = [], [], []
         for _ in range(PHYSICS_REPEATS):
@@ -86,6 +95,8 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True) -> dict[str, 
                 [(run - bare) / len(ctrl) * 1e6 for run, bare in zip(runs, bares)])),
             "real_time_factor": float(recorded.t[-1]) / run_median,
             "qp_failures": int(recorded.qp_fallback.sum()),
+            "physics_qp_hot_starts": physics_qp.hot_starts,
+            "physics_qp_solves": physics_qp.solves,
         })
     atomic_write_json(out / "bench.json", results)
     for key, value in results.items():
