@@ -315,8 +315,6 @@ class CbfQp:
         working set of :meth:`_active_set`."""
         self._use_public_api = use_public_api
         self._hot_start = hot_start
-        self._previous_tried = False
-        """True while the current step's hot start has failed with _previous_active."""
 
         p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
         self._p_diag = p_diag
@@ -483,24 +481,18 @@ class CbfQp:
         self.solves += 1
         if not math.isfinite(float(p.sum())):  # NaN or inf: rows OSQP cannot take
             return self._rejected(block, h_s, "non-finite state")
-        self._previous_tried = False
-        if self._hot_start and self._previous_active is not None:
-            previous = self._previous_active
-            if isinstance(previous, np.ndarray):  # OSQP's dual of the last solve
-                previous = self._active_from_dual(previous)
+        previous = self._previous_working_set() if self._hot_start else None
+        if previous is not None:
             try:
                 refined = self._active_set(previous)
             except np.linalg.LinAlgError:
                 refined = None
-            # Failed on these rows; _certified need not try it again.
-            self._previous_tried = refined is None
             if refined is not None:
                 x, self._previous_active = refined
                 self.hot_starts += 1
-                return QpResult(u=x[:8].reshape(4, 2), slack=x[8:10], status=HOT_START_STATUS,
-                                fallback=False, iterations=0, lambda_weights=block[:, :4],
-                                lambda_points=block[:, 4:6], h_obstacle=block[:, 6],
-                                h_shape=h_s)
+                return self._result(x, HOT_START_STATUS, 0, block, h_s)
+        # A set the hot start just rejected fails again on the same rows.
+        retry_previous = previous is None
         if self._solver is None:
             self._setup()
         elif not self._solver.update(self._A_flat.take(self._nz_flat),
@@ -510,39 +502,48 @@ class CbfQp:
         self._lower_changed = False
         solution = self._solver.solve()
         iterations = solution.iterations
-        x = self._certified(solution)
+        x = self._certified(solution, retry_previous)
         if x is None:
             # Recovery 1: tighter tolerance, warm-started.
             self.refinements += 1
             solution = self._solver.solve(eps=REFINE_EPS, max_iter=RECOVERY_MAX_ITER)
             iterations += solution.iterations
-            x = self._certified(solution)
+            x = self._certified(solution, retry_previous)
         if x is None:
             # Recovery 2: a fresh OSQP instance on this state (new scaling, cold start).
             self.resetups += 1
             self._setup()
             solution = self._solver.solve(max_iter=RECOVERY_MAX_ITER)
             iterations += solution.iterations
-            x = self._certified(solution)
-        status = solution.status
-        if x is not None:
-            u, slack, fallback = x[:8].reshape(4, 2), x[8:10], False
-        else:
-            u, slack, fallback = np.zeros((4, 2)), np.zeros(2), True
-            status = f"{status} (not certified)"
+            x = self._certified(solution, retry_previous)
+        if x is None:
             self.failures += 1
-        return QpResult(u=u, slack=slack, status=status, fallback=fallback,
-                        iterations=iterations, lambda_weights=block[:, :4],
-                        lambda_points=block[:, 4:6], h_obstacle=block[:, 6], h_shape=h_s)
+        return self._result(x, solution.status, iterations, block, h_s)
 
     def _rejected(self, block: np.ndarray, h_s: float, reason: str) -> QpResult:
         """The counted fallback for a state OSQP was not given (or refused)."""
         self._lower_changed = True  # resend both bound vectors next time
         self.failures += 1
-        return QpResult(u=np.zeros((4, 2)), slack=np.zeros(2),
-                        status=f"{reason} (not certified)", fallback=True, iterations=0,
-                        lambda_weights=block[:, :4], lambda_points=block[:, 4:6],
-                        h_obstacle=block[:, 6], h_shape=h_s)
+        return self._result(None, reason, 0, block, h_s)
+
+    @staticmethod
+    def _result(x: np.ndarray | None, status: str, iterations: int, block: np.ndarray,
+                h_s: float) -> QpResult:
+        """QpResult of solution x (10,), or of the fallback u = 0 when x is None."""
+        if x is None:
+            u, slack, status = np.zeros((4, 2)), np.zeros(2), f"{status} (not certified)"
+        else:
+            u, slack = x[:8].reshape(4, 2), x[8:10]
+        return QpResult(u=u, slack=slack, status=status, fallback=x is None,
+                        iterations=iterations, lambda_weights=block[:, :4],
+                        lambda_points=block[:, 4:6], h_obstacle=block[:, 6], h_shape=h_s)
+
+    def _previous_working_set(self) -> list[int] | None:
+        """The last certified step's active set as a working set, or None."""
+        previous = self._previous_active
+        if isinstance(previous, np.ndarray):  # OSQP's dual of the last solve
+            return self._active_from_dual(previous)
+        return previous
 
     def _setup(self) -> None:
         """Create the OSQP instance on the current state's data, so that its
@@ -563,14 +564,16 @@ class CbfQp:
         np.maximum(over, self._lower - ax, out=over)
         return float(over.max())
 
-    def _certified(self, solution: OsqpSolution) -> np.ndarray | None:
+    def _certified(self, solution: OsqpSolution, retry_previous: bool = True
+                   ) -> np.ndarray | None:
         """A feasible, optimal point from this OSQP result, or None.
 
         OSQP's iterate is taken when OSQP reports ``solved`` and it meets
         every row to FEASIBILITY_TOL (the common case; a non-finite iterate
         fails that test too). Otherwise :meth:`_active_set`, which returns
         only KKT points, is seeded with the previous step's active set
-        (unless the hot start just failed with it on these rows), then with
+        (unless ``retry_previous`` is False: the hot start just failed with
+        it on these rows), then with
         the active set guessed from OSQP's dual and from its primal iterate;
         last, :meth:`_dual_active_set` solves from scratch.
         """
@@ -587,10 +590,8 @@ class CbfQp:
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             return None
         guesses = [self._active_from_dual(y), self._active_from_primal(x)]
-        if self._previous_active is not None and not self._previous_tried:
-            previous = self._previous_active
-            if isinstance(previous, np.ndarray):  # OSQP's dual of the last solve
-                previous = self._active_from_dual(previous)
+        previous = self._previous_working_set() if retry_previous else None
+        if previous is not None:
             guesses.insert(0, previous)
         try:
             for working in guesses:

@@ -96,18 +96,11 @@ class Plant:
         """(4, 3) [m]."""
         return self.data.site_xpos[self.ids.hardpoint_sites]
 
-    def refresh_kinematics(self) -> None:
-        """Positions and com-based velocities of the current qpos, qvel
-        (mj_step leaves those of the state before its integration). The
-        runner gets them from mj_step1 instead, at no extra cost."""
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_comPos(self.model, self.data)
-        mujoco.mj_comVel(self.model, self.data)
-
     def hardpoint_velocities(self, out: np.ndarray | None = None) -> np.ndarray:
         """World linear velocity of each hardpoint, (4, 3) [m/s], written to
         ``out`` or a fresh array (MuJoCo's mj_objectVelocity on cvel; current
-        after :meth:`refresh_kinematics` or mj_forward)."""
+        after mj_step1 or mj_forward; mj_step leaves those of the state
+        before its integration)."""
         out = np.empty((4, 3)) if out is None else out
         buffer, model, data = self._velocity_buffer, self.model, self.data
         for k, site in enumerate(self._hardpoint_site_ids):

@@ -233,10 +233,18 @@ def test_paper_full_run_meets_every_invariant() -> None:
     assert metrics["final_standoff_error_m"] <= 0.1
 
 
+def refresh_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Positions and com-based velocities of the current qpos, qvel, by the
+    explicit passes (the reference the runner's mj_step1 reading is checked against)."""
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    mujoco.mj_comVel(model, data)
+
+
 def test_hardpoint_velocity_matches_rigid_body_formula_and_finite_differences() -> None:
     """Plant.hardpoint_velocities (mj_objectVelocity on cvel) against v_com + (R w_body) x r
     from the free joints, and against a central difference of the site positions along
-    qvel, after steps (so that refresh_kinematics' role is exercised); and the runner's
+    qvel, after steps and a kinematics refresh; and the runner's
     reading after mj_step1 gives the same values."""
     from mjsim.physics import Plant
 
@@ -248,7 +256,7 @@ def test_hardpoint_velocity_matches_rigid_body_formula_and_finite_differences() 
         data.qvel[ids.qvel_adr[k]:ids.qvel_adr[k] + 6] = rng.normal(size=6)
     for _ in range(3):
         mujoco.mj_step(model, data)
-    plant.refresh_kinematics()
+    refresh_kinematics(model, data)
     measured = plant.hardpoint_velocities()
 
     formula = np.zeros((4, 3))
@@ -276,7 +284,7 @@ def test_hardpoint_velocity_matches_rigid_body_formula_and_finite_differences() 
         mujoco.mj_step(model, data)
     fresh = Plant(scenario, scenario.payload.mass)
     fresh.data.qpos[:], fresh.data.qvel[:] = data.qpos, data.qvel
-    fresh.refresh_kinematics()
+    refresh_kinematics(fresh.model, fresh.data)
     current = fresh.hardpoints().copy(), fresh.hardpoint_velocities()
     assert np.abs(plant.hardpoints() - current[0]).max() > 1e-6  # stale after mj_step
     mujoco.mj_step1(model, data)
