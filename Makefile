@@ -9,12 +9,12 @@ TEST_VENV := .venv-test
 
 $(DEMO_VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(DEMO_VENV)
-	$(DEMO_VENV)/bin/pip install -e .
+	$(DEMO_VENV)/bin/pip install -e '.[fast]'
 	touch $@
 
 $(TEST_VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(TEST_VENV)
-	$(TEST_VENV)/bin/pip install -e '.[test,cluster,parquet]'
+	$(TEST_VENV)/bin/pip install -e '.[test,cluster,parquet,fast]'
 	touch $@
 
 demo: $(DEMO_VENV)/.installed

@@ -47,8 +47,11 @@ for the physics loop, which runs it at every step: it reads the freejoint
 rows (position, quaternion, velocity, body rate) straight from MuJoCo's
 arrays, holds yaw_ref and the references between QP updates, and returns
 the thrusts and a clip count in ~20 numpy calls (6.6 us against compute's
-38 us for N = 4 on the development machine; its docstring says how). The
-tests hold the two to rounding on random states, saturated or not, and in
+38 us for N = 4 on the development machine; its docstring says how). A
+third, :mod:`controllers.flight_compiled`, writes the same law one scalar
+at a time and compiles it with numba when the optional ``[fast]`` extra is
+installed (~0.5 us a call; the physics runner's default then). The tests
+hold all three to rounding on random states, saturated or not, and in
 closed loop.
 
 Cost of ``compute``. N = 4 tiny arrays make every numpy call overhead-bound
@@ -552,7 +555,7 @@ class FastFlightKernel:
         return thrusts_from_state
 
     def bind(self, qpos: np.ndarray, qvel: np.ndarray, qpos_index: np.ndarray,
-             qvel_index: np.ndarray) -> Callable[[], tuple[np.ndarray, int]]:
+             qvel_index: np.ndarray, thrusts_out: np.ndarray) -> Callable[[], int]:
         """``thrusts_from_state`` on persistent state arrays, gathered in place.
 
         Args:
@@ -562,29 +565,35 @@ class FastFlightKernel:
                 quaternion wxyz, one column per vehicle.
             qvel_index: (6, N) indices into qvel: world linear velocity, body
                 angular velocity.
+            thrusts_out: (N, 4) array (e.g. a view of ``data.ctrl``) that every
+                call overwrites with the thrusts [N].
 
         Returns:
-            A no-argument callable returning ``(thrusts, n_clipped)`` exactly
-            as ``thrusts_from_state(qpos[qpos_index].T, qvel[qvel_index].T)``
-            would, without the two temporary gathers. Valid after the first
-            :meth:`set_reference`.
+            A no-argument callable that writes into ``thrusts_out`` the thrusts
+            ``thrusts_from_state(qpos[qpos_index].T, qvel[qvel_index].T)``
+            would return, without the two temporary gathers, and returns the
+            clip count. Valid after the first :meth:`set_reference`.
         """
         if not self._ready:
             raise RuntimeError("FastFlightKernel: call set_reference() before bind()")
         qpos_t, qvel_t = self._state_rows
         qpos_index = np.ascontiguousarray(qpos_index, dtype=np.intp)
         qvel_index = np.ascontiguousarray(qvel_index, dtype=np.intp)
-        if qpos_index.shape != qpos_t.shape or qvel_index.shape != qvel_t.shape:
+        if (qpos_index.shape != qpos_t.shape or qvel_index.shape != qvel_t.shape
+                or thrusts_out.shape != (self.n_vehicles, 4)):
             raise ValueError(f"FastFlightKernel.bind: index shapes must be {qpos_t.shape} and "
-                             f"{qvel_t.shape}, got {qpos_index.shape} and {qvel_index.shape}")
+                             f"{qvel_t.shape} and thrusts_out ({self.n_vehicles}, 4), got "
+                             f"{qpos_index.shape}, {qvel_index.shape} and {thrusts_out.shape}")
         take_qpos, take_qvel, finish = qpos.take, qvel.take, self._thrusts_from_work
 
-        def thrusts_from_bound_state() -> tuple[np.ndarray, int]:
+        def thrusts_into_output() -> int:
             take_qpos(qpos_index, out=qpos_t)
             take_qvel(qvel_index, out=qvel_t)
-            return finish()
+            thrusts, count = finish()
+            thrusts_out[...] = thrusts
+            return count
 
-        return thrusts_from_bound_state
+        return thrusts_into_output
 
 
 def _kernel_table(controller: FlightController) -> tuple[list[int], list[int], np.ndarray]:

@@ -72,10 +72,14 @@ class VelocityIntegral:
         """
         if not self._step:
             return u
+        # np.minimum(np.maximum(.)) is np.clip (NaN included) at a third of its
+        # call overhead; this runs once per control period in the physics loop.
         z = self.value
         if u_held is not None:
             z = z + self._step * (u_held - velocity)
-            np.clip(z, -self._limit, self._limit, out=z)
-        command = np.clip(u + z, -self._command_limit, self._command_limit)
+            np.minimum(np.maximum(z, -self._limit, out=z), self._limit, out=z)
+        command = u + z
+        np.minimum(np.maximum(command, -self._command_limit, out=command),
+                   self._command_limit, out=command)
         self.value = command - u
         return command

@@ -5,6 +5,8 @@
 * Physics: the whole physics run (no video) vs bare ``mj_step`` on the same
   compiled model for the same number of steps, replaying the run's rotor
   commands open loop (:func:`replay_seconds`), so both visit the same states.
+  With the compiled flight law (numba) the numpy kernel is measured too
+  (``numpy_kernel_*``), so the two can be compared in one run.
 * How many QP steps the hot start certified (``*_qp_hot_starts`` of
   ``*_qp_solves``), in the kinematic run and the recorded physics run.
 """
@@ -12,6 +14,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +22,7 @@ import mujoco
 import numpy as np
 
 from controllers.cbf_qp import CbfQp
+from controllers.flight_compiled import flight_kernel_build, resolve_flight_kernel
 from mjsim.bench_qp import bench_qp
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
@@ -52,8 +56,56 @@ def replay_seconds(scenario: Scenario, ctrl: np.ndarray) -> tuple[float, np.ndar
     return time.perf_counter() - start, data.qpos.copy()
 
 
-def run_bench(scenario: Scenario, out: Path, physics: bool = True) -> dict[str, Any]:
-    """Write ``out/bench.json`` and print it."""
+def physics_bench(scenario: Scenario, flight_kernel: str) -> dict[str, Any]:
+    """The physics run against bare ``mj_step``, one flight kernel.
+
+    One untimed run records data.ctrl at every step; then PHYSICS_REPEATS
+    interleaved pairs (closed-loop run, open-loop replay of those
+    commands), each pair back to back so that both see the same machine
+    load. Medians are reported, with every sample.
+    """
+    physics_qp = CbfQp(qp_params(scenario, with_safety=True))
+    options = PhysicsOptions(record_state=False, flight_kernel=flight_kernel)
+    recorded = run_physics(scenario, replace(options, record_ctrl=True), qp=physics_qp)
+    ctrl = recorded.extra["ctrl"]
+    runs, bares, diffs = [], [], []
+    for _ in range(PHYSICS_REPEATS):
+        log = run_physics(scenario, options)
+        if not np.array_equal(log.p, recorded.p):
+            raise RuntimeError("physics run is not deterministic: replay would not match")
+        bare, final_qpos = replay_seconds(scenario, ctrl)
+        runs.append(log.wall_time_s)
+        bares.append(bare)
+        diffs.append(float(np.max(np.abs(final_qpos - recorded.extra["final_qpos"]))))
+    ratios = [run / bare for run, bare in zip(runs, bares)]
+    run_median = float(np.median(runs))
+    return {
+        "flight_kernel": flight_kernel_build(flight_kernel),
+        "physics_run_wall_s": run_median,
+        "bare_step_wall_s": float(np.median(bares)),
+        "physics_steps": len(ctrl),
+        "physics_repeats": PHYSICS_REPEATS,
+        "physics_run_wall_s_samples": runs,
+        "bare_step_wall_s_samples": bares,
+        "bare_replay_max_qpos_diff": max(diffs),
+        "physics_overhead_ratio": float(np.median(ratios)),
+        "physics_overhead_us_per_step": float(np.median(
+            [(run - bare) / len(ctrl) * 1e6 for run, bare in zip(runs, bares)])),
+        "real_time_factor": float(recorded.t[-1]) / run_median,
+        "qp_failures": int(recorded.qp_fallback.sum()),
+        "physics_qp_hot_starts": physics_qp.hot_starts,
+        "physics_qp_solves": physics_qp.solves,
+    }
+
+
+def run_bench(scenario: Scenario, out: Path, physics: bool = True,
+              flight_kernel: str = "auto") -> dict[str, Any]:
+    """Write ``out/bench.json`` and print it.
+
+    The physics keys are those of ``flight_kernel`` (by default the one
+    ``mjsim fly`` uses). When that is the compiled law, the numpy kernel is
+    measured too, in the same process, under ``numpy_kernel_*`` keys.
+    """
     start = time.perf_counter()
     kinematic_qp = CbfQp(qp_params(scenario, with_safety=False))
     kinematic = run_kinematic(scenario, qp=kinematic_qp)
@@ -63,41 +115,12 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True) -> dict[str, 
                                "kinematic_qp_solves": kinematic_qp.solves}
     results.update(bench_qp(kinematic.p, scenario))
     if physics:
-        # One untimed run records data.ctrl at every step; then PHYSICS_REPEATS
-        # interleaved pairs (closed-loop run, open-loop replay of those
-        # commands), each pair back to back so that both see the same
-        # machine load. Medians are reported, with every sample.
-        physics_qp = CbfQp(qp_params(scenario, with_safety=True))
-        recorded = run_physics(scenario, PhysicsOptions(record_state=False, record_ctrl=True),
-                               qp=physics_qp)
-        ctrl = recorded.extra["ctrl"]
-        runs, bares, diffs = [], [], []
-        for _ in range(PHYSICS_REPEATS):
-            log = run_physics(scenario, PhysicsOptions(record_state=False))
-            if not np.array_equal(log.p, recorded.p):
-                raise RuntimeError("physics run is not deterministic: replay would not match")
-            bare, final_qpos = replay_seconds(scenario, ctrl)
-            runs.append(log.wall_time_s)
-            bares.append(bare)
-            diffs.append(float(np.max(np.abs(final_qpos - recorded.extra["final_qpos"]))))
-        ratios = [run / bare for run, bare in zip(runs, bares)]
-        run_median = float(np.median(runs))
-        results.update({
-            "physics_run_wall_s": run_median,
-            "bare_step_wall_s": float(np.median(bares)),
-            "physics_steps": len(ctrl),
-            "physics_repeats": PHYSICS_REPEATS,
-            "physics_run_wall_s_samples": runs,
-            "bare_step_wall_s_samples": bares,
-            "bare_replay_max_qpos_diff": max(diffs),
-            "physics_overhead_ratio": float(np.median(ratios)),
-            "physics_overhead_us_per_step": float(np.median(
-                [(run - bare) / len(ctrl) * 1e6 for run, bare in zip(runs, bares)])),
-            "real_time_factor": float(recorded.t[-1]) / run_median,
-            "qp_failures": int(recorded.qp_fallback.sum()),
-            "physics_qp_hot_starts": physics_qp.hot_starts,
-            "physics_qp_solves": physics_qp.solves,
-        })
+        results.update(physics_bench(scenario, flight_kernel))
+        if resolve_flight_kernel(flight_kernel) == "compiled":
+            numpy_kernel = physics_bench(scenario, "numpy")
+            results.update({f"numpy_kernel_{key}": numpy_kernel[key] for key in (
+                "physics_run_wall_s", "bare_step_wall_s", "physics_overhead_ratio",
+                "physics_overhead_us_per_step", "real_time_factor", "qp_failures")})
     atomic_write_json(out / "bench.json", results)
     for key, value in results.items():
         print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")

@@ -80,15 +80,26 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     scenario = _scenario(args, {"sim.duration": args.duration, "payload.mass": args.payload_mass,
                                 "flight.compensation": args.compensation})
+    flight_kernel = _flight_kernel(args.flight_kernel)
     out = writable_dir(Path(args.out))
     render_options = _render_options(args) if args.video else None
-    options = PhysicsOptions(with_safety=not args.paper_exact)
+    options = PhysicsOptions(with_safety=not args.paper_exact, flight_kernel=flight_kernel)
     metrics = fly_job(scenario, out, options)
     if render_options is not None:
         from mjsim.render import render_run
 
         print(f"  wrote {render_run(out, render_options)}")
     return _exit_status(metrics, allow_unsafe=args.allow_unsafe)
+
+
+def _flight_kernel(name: str) -> str:
+    """The --flight-kernel value (argparse has checked the name), refused when it cannot run."""
+    from controllers.flight_compiled import COMPILED_AVAILABLE
+
+    if name == "compiled" and not COMPILED_AVAILABLE:
+        raise InputError("--flight-kernel: 'compiled' needs numba, which is not installed "
+                         "(pip install 'mjsim[fast]'); 'numpy' and 'auto' run without it")
+    return name
 
 
 def _render_options(args: argparse.Namespace):
@@ -131,8 +142,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from mjsim.bench import run_bench
 
     scenario = _scenario(args)
+    flight_kernel = _flight_kernel(args.flight_kernel)
     out = writable_dir(Path(args.out))
-    run_bench(scenario, out, physics=not args.no_physics)
+    run_bench(scenario, out, physics=not args.no_physics, flight_kernel=flight_kernel)
     return EXIT_OK
 
 
@@ -166,6 +178,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("scenario", nargs="?", default=None,
                        help="scenario TOML (default: the paper's Section IV)")
 
+    def flight_kernel_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--flight-kernel", choices=("auto", "numpy", "compiled"), default="auto",
+                       help="flight law at every physics step: numpy, or compiled with numba "
+                            "(pip install 'mjsim[fast]'); auto: compiled when installed")
+
     p = sub.add_parser("kinematic", help="fly the kinematic model (eq. (1)) and write figures")
     scenario_arg(p)
     p.add_argument("--out", required=True, help="output directory")
@@ -187,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-unsafe", action="store_true",
                    help="exit 0 even after a collision or a negative clearance")
     p.add_argument("--video", action="store_true", help="render DIR/video.mp4 after the run")
+    flight_kernel_arg(p)
     _add_render_arguments(p)
     p.set_defaults(func=cmd_fly)
 
@@ -209,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_arg(p)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-physics", action="store_true", help="skip the physics benchmarks")
+    flight_kernel_arg(p)
     p.set_defaults(func=cmd_bench)
     return parser
 

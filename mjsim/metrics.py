@@ -153,6 +153,8 @@ def physics_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
         "unstable": bool(int(extra["unstable"])),
         "safety_margins": bool(int(extra["with_safety"])),
         "guidance_input": str(extra["guidance_input"]),
+        # Logs written before the compiled kernel existed were all flown by numpy.
+        "flight_kernel": str(extra.get("flight_kernel", "numpy")),
         "reference_deviation_max_m": float(
             np.linalg.norm(log.p - extra["reference"], axis=2).max()),
     }

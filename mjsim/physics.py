@@ -2,7 +2,9 @@
 
 Per physics step (dt = ``sim.timestep``) the flight controller maps the
 held velocity command to rotor thrusts, which enter MuJoCo only through the
-rotor actuators (``data.ctrl``). Every ``control_substeps`` steps the QP is
+rotor actuators (``data.ctrl``); the law runs as the numpy kernel or, with
+numba installed, compiled (``PhysicsOptions.flight_kernel``; the two agree
+to rounding, and the log records which one flew). Every ``control_substeps`` steps the QP is
 solved and its output held (zero-order hold), either on the hardpoints' xy
 (``safety.guidance_input = "measured"``, the default, and ``--paper-exact``;
 the command is then the QP output plus the velocity integral of
@@ -23,6 +25,7 @@ import numpy as np
 
 from controllers.cbf_qp import CbfQp
 from controllers.flight import FlightController, FlightGains
+from controllers.flight_compiled import make_flight_kernel, resolve_flight_kernel
 from controllers.geometry import lambda_points_batch
 from controllers.vehicle import QuadrotorParams
 from controllers.velocity_integral import VelocityIntegral
@@ -54,6 +57,10 @@ class PhysicsOptions:
         record_state: Log qpos at the control rate (needed to re-render).
         record_ctrl: Log data.ctrl at every physics step (``extra["ctrl"]``,
             (steps, nu)), so that ``mjsim bench`` can replay the run open loop.
+        flight_kernel: Implementation of the flight law at every physics
+            step: "numpy" (``FastFlightKernel``), "compiled" (numba, the
+            ``[fast]`` extra) or "auto" (compiled when numba is installed).
+            The two agree to rounding; the log records which one ran.
     """
 
     payload_mass: float | None = None
@@ -62,6 +69,10 @@ class PhysicsOptions:
     with_safety: bool = True
     record_state: bool = True
     record_ctrl: bool = False
+    flight_kernel: str = "auto"
+
+    def __post_init__(self) -> None:
+        resolve_flight_kernel(self.flight_kernel)  # one-line ValueError naming the value
 
 
 class Plant:
@@ -80,6 +91,7 @@ class Plant:
         self.actuator_index = ids.actuators.ravel()
         self._hardpoint_site_ids = [int(site) for site in ids.hardpoint_sites]
         self._velocity_buffer = np.zeros(6)
+        self._warning_counts = self.data.warning.number  # a live view of MuJoCo's counters
         self.payload_mass = effective_payload_mass(payload_mass)
         mujoco.mj_forward(self.model, self.data)
 
@@ -110,7 +122,7 @@ class Plant:
 
     def warnings(self) -> list[str]:
         """Names of the MuJoCo warnings raised so far (cheap when there are none)."""
-        counts = self.data.warning.number
+        counts = self._warning_counts
         if not counts[_WARNING_INDEX].any():
             return []
         return [f"MuJoCo warning {w.name} ({counts[int(w)]}x)" for w in _WARNINGS
@@ -186,7 +198,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     events: list[str] = []
     unstable = False
     qpos, qvel = data.qpos, data.qvel
-    kernel = controller.fast_kernel(yaw_ref=0.0)
+    kernel_name = resolve_flight_kernel(options.flight_kernel)
+    kernel = make_flight_kernel(controller, kernel_name, yaw_ref=0.0)
     flight_step = None  # kernel.bind(...) after the first set_reference
     # Transposed gathers: one fancy index each, rows = state components.
     qpos_rows = (ids.qpos_adr[:, None] + np.arange(7)).T.copy()  # pos xyz + quat wxyz
@@ -247,12 +260,10 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             break
         kernel.set_reference(v_cmd, z_ref)
         if flight_step is None:
-            flight_step = kernel.bind(qpos, qvel, qpos_rows, qvel_rows)
+            flight_step = kernel.bind(qpos, qvel, qpos_rows, qvel_rows, rotor_ctrl)
         finish_step = mj_step2
         for _ in range(substeps):
-            thrusts, clipped = flight_step()
-            rotor_ctrl[:] = thrusts
-            saturated += clipped
+            saturated += flight_step()  # writes the rotor thrusts into data.ctrl
             if record_ctrl:
                 ctrl_log[step] = data.ctrl
                 step += 1
@@ -299,6 +310,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         "compensation": np.array(compensation),
         "with_safety": np.array(int(options.with_safety)),
         "guidance_input": np.array("reference" if use_reference else "measured"),
+        "flight_kernel": np.array(kernel_name),
     }
     if options.record_state:
         extra["qpos"] = qpos_log[:n]

@@ -276,10 +276,15 @@ def _source_files() -> list[tuple[str, Path]]:
 
 
 def source_digest() -> str:
-    """sha256 over the source of ``mjsim/``, ``controllers/`` and ``models/*.xml`` (as on disk)."""
+    """sha256 over the source of ``mjsim/``, ``controllers/`` and ``models/*.xml`` (as on
+    disk) and the flight kernel the runs use (numpy, or numba and its version: the two
+    agree only to rounding, so their runs are not mixed in one table)."""
+    from controllers.flight_compiled import flight_kernel_build
+
     digest = hashlib.sha256()
     for name, path in _source_files():
         digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    digest.update(b"flight_kernel\0" + flight_kernel_build().encode())
     return digest.hexdigest()
 
 
@@ -291,7 +296,10 @@ def code_version() -> dict[str, str]:
         version = metadata.version("mjsim")
     except metadata.PackageNotFoundError:
         version = "unknown"
-    return {"mjsim_version": version, "source_sha256": source_digest()}
+    from controllers.flight_compiled import flight_kernel_build
+
+    return {"mjsim_version": version, "source_sha256": source_digest(),
+            "flight_kernel": flight_kernel_build()}
 
 
 def _sha256(text: str) -> str:

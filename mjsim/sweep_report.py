@@ -120,7 +120,8 @@ def summary_text(outcomes: Sequence[RunOutcome], title: str, duration_s: float,
     """Markdown: per mode the largest safe mass and a table of the runs."""
     failed = sum(o.status != "ok" for o in outcomes)
     header = (f"{len(outcomes)} runs ({failed} failed), {duration_s:g} s simulated each; "
-              f"mjsim {code.get('mjsim_version')}, source {code.get('source_sha256', '')[:12]}.")
+              f"mjsim {code.get('mjsim_version')}, source {code.get('source_sha256', '')[:12]}, "
+              f"flight kernel {code.get('flight_kernel', 'numpy')}.")
     rule = ("Safe: the run finished, stayed stable, had zero collisions, every "
             "obstacle clearance > 0, and every hardpoint stayed within "
             f"{ALTITUDE_LOSS_M:g} m of its altitude (it carried the payload).")

@@ -20,6 +20,7 @@ from controllers.flight import (
     FlightGains,
     rotation_from_quaternion,
 )
+from controllers.flight_compiled import COMPILED_AVAILABLE, make_flight_kernel
 from controllers.mixer import Mixer
 from controllers.vehicle import GRAVITY, QuadrotorParams
 
@@ -378,11 +379,17 @@ def random_case(rng: np.random.Generator, n: int, regime: str) -> dict[str, np.n
     }
 
 
+KERNELS = ["numpy", pytest.param("compiled", marks=pytest.mark.skipif(
+    not COMPILED_AVAILABLE, reason="numba (the [fast] extra) is not installed"))]
+
+
+@pytest.mark.parametrize("kernel_name", KERNELS)
 @pytest.mark.parametrize("gains", [GAINS, GAINS_NONE])
 @pytest.mark.parametrize("regime", list(REGIMES))
-def test_fast_kernel_matches_compute(gains, regime):
+def test_fast_kernel_matches_compute(gains, regime, kernel_name):
     """Same law: same thrusts, clip flags and count as compute() on random
-    states, with and without mixer saturation.
+    states, with and without mixer saturation, for the numpy kernel and the
+    compiled scalar law (controllers/flight_compiled.py).
 
     Tolerance: the two evaluate the law in different orders (hypot against
     the root of a dot product, the homogeneous tilt limit, B^-1 folded into
@@ -392,7 +399,8 @@ def test_fast_kernel_matches_compute(gains, regime):
     max|B^-1 w|) leaves a factor 30 over that (measured over 6000 calls:
     1.5e-15 of it, 3e-14 N).
     The saturated re-allocation is a Lipschitz function of B^-1 w away from
-    its measure-zero branch switches, so the same bound holds there.
+    its measure-zero branch switches, so the same bound holds there. The
+    compiled law sums fewer terms per thrust (measured: 1.1e-15 of the bound).
     """
     rng = np.random.default_rng(20 + list(REGIMES).index(regime))
     n = 4
@@ -404,7 +412,7 @@ def test_fast_kernel_matches_compute(gains, regime):
         ref = ctrl.compute(c["position"], c["velocity"],
                            np.array([_quat_to_matrix(q) for q in c["quaternion"]]),
                            c["omega"], c["v_ref"], c["z_ref"], c["yaw_ref"], c["a_ref"])
-        kernel = ctrl.fast_kernel(c["yaw_ref"])
+        kernel = make_flight_kernel(ctrl, kernel_name, c["yaw_ref"])
         kernel.set_reference(c["v_ref"], c["z_ref"], c["a_ref"])
         thrusts, count = kernel.thrusts_from_state(
             np.hstack([c["position"], c["quaternion"]]), np.hstack([c["velocity"], c["omega"]]))
@@ -417,13 +425,17 @@ def test_fast_kernel_matches_compute(gains, regime):
                                                               c["quaternion"]]).ravel()])
         qvel = np.concatenate([rng.normal(size=5), np.hstack([c["velocity"],
                                                               c["omega"]]).ravel()])
+        ctrl_buffer = np.full(2 + 4 * n + 3, -1.0)  # like data.ctrl: other actuators around
         bound = kernel.bind(qpos, qvel, (3 + 7 * np.arange(n)[:, None] + np.arange(7)).T,
-                            (5 + 6 * np.arange(n)[:, None] + np.arange(6)).T)
-        bound_thrusts, bound_count = bound()
-        np.testing.assert_array_equal(bound_thrusts, thrusts)
+                            (5 + 6 * np.arange(n)[:, None] + np.arange(6)).T,
+                            ctrl_buffer[2:2 + 4 * n].reshape(n, 4))
+        bound_count = bound()
+        np.testing.assert_array_equal(ctrl_buffer[2:2 + 4 * n].reshape(n, 4), thrusts)
+        assert np.all(ctrl_buffer[:2] == -1.0) and np.all(ctrl_buffer[2 + 4 * n:] == -1.0)
         assert bound_count == count
         assert count == int(ref.clipped.sum())
-        np.testing.assert_array_equal(kernel.clipped(), ref.clipped)
+        if kernel_name == "numpy":
+            np.testing.assert_array_equal(kernel.clipped(), ref.clipped)
         assert thrusts.min() >= 0.0 and thrusts.max() <= t_max
         saturated += bool(count)
     # Both branches are exercised.
@@ -517,15 +529,16 @@ class RigidQuadrotor:
 
 
 def fly(ctrl: FlightController, body: RigidQuadrotor, v_ref, duration: float,
-        z_ref: float = 1.5, a_ref=None, fast: bool = False) -> np.ndarray:
+        z_ref: float = 1.5, a_ref=None, fast: bool | str = False) -> np.ndarray:
     """Closed loop at the physics rate DT; returns the state log (steps + 1, 13).
     ``v_ref`` and ``a_ref`` are (2,) arrays or functions of time. ``fast``
-    flies :class:`FastFlightKernel` (heading 0) instead of ``compute``, fed
-    the freejoint rows [p, q] and [v, w] as the physics runner gathers them."""
+    (True or a kernel name of ``make_flight_kernel``; True is "numpy") flies
+    that kernel (heading 0) instead of ``compute``, fed the freejoint rows
+    [p, q] and [v, w] as the physics runner gathers them."""
     steps = round(duration / DT)
     log = np.empty((steps + 1, 13))
     log[0] = body.state
-    kernel = ctrl.fast_kernel(0.0) if fast else None
+    kernel = make_flight_kernel(ctrl, "numpy" if fast is True else fast) if fast else None
     for i in range(steps):
         s = body.state
         vr = v_ref(i * DT) if callable(v_ref) else v_ref
@@ -672,7 +685,8 @@ def test_ramp_lag_and_acceleration_feedforward():
     assert abs(slope * t_end - fed[-1, 3]) < 1e-6
 
 
-def test_fast_kernel_flies_like_compute():
+@pytest.mark.parametrize("kernel_name", KERNELS)
+def test_fast_kernel_flies_like_compute(kernel_name):
     """From a 0.8 rad tilt spinning at 3 rad/s, a 1 m/s diagonal step: the
     mixer saturates (93 of the 1000 steps) and the tilt limit is active. The
     kernel's closed loop follows compute's to rounding: the per-step thrust
@@ -683,7 +697,7 @@ def test_fast_kernel_flies_like_compute():
     8e-6 or 4e-6)."""
     direction = np.array([1.0, 1.0]) / np.sqrt(2)
     logs = []
-    for fast in (False, True):
+    for fast in (False, kernel_name):
         body = RigidQuadrotor(PARAMS, PARAMS.mass + PAYLOAD_SHARE)
         tilt = 0.8
         body.state[6:10] = [np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0]

@@ -15,6 +15,7 @@ import pytest
 
 from controllers.cbf_qp import CbfQp
 from controllers.flight import FlightController
+from controllers.flight_compiled import COMPILED_AVAILABLE
 from controllers.geometry import EDGES
 from controllers.vehicle import QuadrotorParams
 from mjsim.guidance import qp_params
@@ -23,6 +24,8 @@ from mjsim.physics import PhysicsOptions, flight_gains, run_physics
 from mjsim.scenario import load_scenario
 
 SCENE = Path(__file__).resolve().parents[1] / "models" / "quadrotor" / "scene.xml"
+needs_numba = pytest.mark.skipif(not COMPILED_AVAILABLE,
+                                 reason="numba (the [fast] extra) is not installed")
 
 
 class SingleVehicle:
@@ -157,7 +160,6 @@ def test_clearance_metric_matches_an_independent_brute_force(paper_short_run) ->
     assert np.all(worst >= metric - 1e-9)
     assert np.all(worst - metric <= 0.1 * 1.2 + 1e-3)
 
-
 def test_thrust_only_through_rotor_actuators(paper_short_run) -> None:
     """No mocap bodies, and the scene has one actuator per rotor and no other."""
     from mjsim.physics import Plant
@@ -170,14 +172,36 @@ def test_thrust_only_through_rotor_actuators(paper_short_run) -> None:
     assert not np.any(plant.data.xfrc_applied)
 
 
-def test_physics_run_is_bit_identical_when_repeated() -> None:
+@pytest.mark.parametrize("kernel", ["numpy", pytest.param("compiled", marks=needs_numba)])
+def test_physics_run_is_bit_identical_when_repeated(kernel: str) -> None:
     scenario = load_scenario()
-    first = run_physics(scenario, PhysicsOptions(duration=1.0))
-    second = run_physics(scenario, PhysicsOptions(duration=1.0))
+    first = run_physics(scenario, PhysicsOptions(duration=1.0, flight_kernel=kernel))
+    second = run_physics(scenario, PhysicsOptions(duration=1.0, flight_kernel=kernel))
     a, b = first.arrays(), second.arrays()
     assert a.keys() == b.keys()
     for name in a:
         assert np.array_equal(a[name], b[name]), name
+    assert str(first.extra["flight_kernel"]) == kernel
+
+
+@needs_numba
+def test_flight_kernels_fly_the_same_run_to_rounding() -> None:
+    """The numpy kernel and the compiled law in the MuJoCo loop: per call they
+    agree to ~1e-15 relative (tests/test_flight.py); the closed loop amplifies
+    that through the QP (its output chatters between box corners in places),
+    measured 3.9e-9 m in qpos after 2 s (4e-5 m at most over the 100 s run).
+    A wrong state address, rotor order or held reference gives O(0.1) m."""
+    scenario = load_scenario()
+    runs = [run_physics(scenario, PhysicsOptions(duration=2.0, flight_kernel=kernel))
+            for kernel in ("numpy", "compiled")]
+    np.testing.assert_allclose(runs[1].extra["qpos"], runs[0].extra["qpos"], rtol=0, atol=1e-7)
+    assert [str(r.extra["flight_kernel"]) for r in runs] == ["numpy", "compiled"]
+    assert int(runs[0].extra["collisions"]) == int(runs[1].extra["collisions"]) == 0
+
+
+def test_physics_options_reject_an_unknown_flight_kernel() -> None:
+    with pytest.raises(ValueError, match="flight_kernel: .*'cuda'"):
+        PhysicsOptions(flight_kernel="cuda")
 
 
 @pytest.mark.parametrize("with_safety", [True, False])
