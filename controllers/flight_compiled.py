@@ -3,19 +3,21 @@
 Same law as :meth:`controllers.flight.FlightController.compute` (module
 docstring of ``controllers.flight``, steps 1-5, with the mixer's priority
 saturation), written one vehicle and one scalar at a time in
-:func:`flight_law`. Unlike the numpy kernels, which pay ~0.4 us per array
-operation on (rows x 4) arrays, a compiled call costs ~1 us for four
-vehicles, most of it numba's argument dispatch; in the physics loop, which
+:func:`flight_law`. The numpy kernels pay ~0.4 us per array operation on
+(rows x 4) arrays, 6.5 us a call; a compiled call costs ~0.6 us for four
+vehicles, most of it numba's argument dispatch. In the physics loop, which
 runs the law at every MuJoCo step, that is the difference between a
 physics overhead ratio of ~1.8 and ~1.4 (README, "Benchmarks").
 
 numba is optional (``pip install 'mjsim[fast]'``). Without it this module
 still imports; :data:`COMPILED_AVAILABLE` is False, and
 :func:`make_flight_kernel` with ``"auto"`` returns the numpy
-:class:`~controllers.flight.FastFlightKernel`. The two kernels agree to
-rounding (tests/test_flight_compiled.py), not bit for bit: a closed-loop
-run's log is bit-identical between repeats with the same kernel, and the
-run records which kernel flew it.
+:class:`~controllers.flight.FastFlightKernel`. With it, the law is compiled
+on the first :class:`CompiledFlightKernel` of a process (~1 s; numba caches
+the machine code under ``__pycache__``, ~0.3 s to load afterwards). The
+kernels agree to rounding (tests/test_flight.py, tests/test_flight_compiled.py),
+not bit for bit: a closed-loop run's log is bit-identical between repeats
+with the same kernel, and the run records which kernel flew it.
 
 The law, per vehicle, heading held at psi (frame choices as in
 :class:`~controllers.flight.FastFlightKernel`):
@@ -265,14 +267,9 @@ class CompiledFlightKernel:
 
     def set_reference(self, v_ref: np.ndarray, z_ref: np.ndarray,
                       a_ref: np.ndarray | None = None) -> None:
-        """Hold new references until the next call (as ``FastFlightKernel.set_reference``).
-
-        Args:
-            v_ref: Horizontal velocity reference, world frame, shape (N, 2) [m/s].
-            z_ref: Altitude reference of the controlled point, shape (N,) [m].
-            a_ref: Horizontal reference acceleration, shape (N, 2) [m/s^2], or
-                None; weighted by ``gains.acceleration_feedforward``.
-        """
+        """Hold new references until the next call: v_ref (N, 2) [m/s], z_ref
+        (N,) [m], a_ref (N, 2) [m/s^2] or None, exactly as
+        :meth:`FastFlightKernel.set_reference` takes them."""
         f_xy, f_z = self._reference_f_xy, self._reference_f_z
         np.multiply(v_ref, self._constants[C_KV], out=f_xy)
         if a_ref is not None and self._gain_a:
