@@ -50,7 +50,7 @@ the thrusts and a clip count in ~20 numpy calls (6.6 us against compute's
 38 us for N = 4 on the development machine; its docstring says how). A
 third, :mod:`controllers.flight_compiled`, writes the same law one scalar
 at a time and compiles it with numba when the optional ``[fast]`` extra is
-installed (~0.5 us a call; the physics runner's default then). The tests
+installed (~0.6 us a call; the physics runner's default then). The tests
 hold all three to rounding on random states, saturated or not, and in
 closed loop.
 

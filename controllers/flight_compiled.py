@@ -9,7 +9,7 @@ vehicles, most of it numba's argument dispatch. In the physics loop, which
 runs the law at every MuJoCo step, that is the difference between a
 physics overhead ratio of ~1.8 and ~1.4 (README, "Benchmarks").
 
-numba is optional (``pip install 'mjsim[fast]'``). Without it this module
+numba is optional (the ``[fast]`` extra). Without it this module
 still imports; :data:`COMPILED_AVAILABLE` is False, and
 :func:`make_flight_kernel` with ``"auto"`` returns the numpy
 :class:`~controllers.flight.FastFlightKernel`. With it, the law is compiled
@@ -51,8 +51,12 @@ try:
 except ImportError:  # the optional [fast] extra is not installed
     numba = None
 
-COMPILED_AVAILABLE = numba is not None
-"""True when numba is importable, i.e. the ``"compiled"`` kernel can run."""
+COMPILED_AVAILABLE = numba is not None and not numba.config.DISABLE_JIT
+"""True when numba is importable and compiles (``NUMBA_DISABLE_JIT=1`` would
+run the law as plain Python, ~40 us a call), i.e. ``"compiled"`` can run."""
+
+INSTALL_HINT = "pip install -e '.[fast]' in the repository"
+"""How to get numba, for error messages."""
 
 FLIGHT_KERNELS = ("auto", "numpy", "compiled")
 """Accepted kernel names; ``"auto"`` is ``"compiled"`` when available, else ``"numpy"``."""
@@ -193,7 +197,7 @@ def saturate_vehicle(collective: float, tau_x: float, tau_y: float, tau_z: float
         out[k] = min(max(base + fraction * tau_z * constants[row + 3], 0.0), t_max)
 
 
-if numba is not None:
+if COMPILED_AVAILABLE:
     # error_model="numpy": a NaN state gives NaN thrusts (the runner reports the
     # non-finite state) instead of a ZeroDivisionError; no fastmath, so the
     # arithmetic is IEEE as written. saturate_vehicle is rebound to its
@@ -207,7 +211,8 @@ else:
 
 
 class CompiledFlightKernel:
-    """:class:`~controllers.flight.FastFlightKernel`'s interface on the compiled law.
+    """The compiled law behind ``FastFlightKernel``'s ``set_reference``,
+    ``thrusts_from_state`` and ``bind`` (no ``clipped()``: the count is returned).
 
     Args:
         controller: Supplies params, gains, m_ff and the mixer, read once.
@@ -220,8 +225,8 @@ class CompiledFlightKernel:
 
     def __init__(self, controller: FlightController, yaw_ref: float | np.ndarray = 0.0) -> None:
         if compiled_flight_law is None:
-            raise RuntimeError("flight_kernel: 'compiled' needs numba "
-                               "(pip install 'mjsim[fast]'); 'numpy' runs without it")
+            raise RuntimeError(f"flight_kernel: 'compiled' needs numba ({INSTALL_HINT}); "
+                               "'numpy' runs without it")
         n = controller.n_vehicles
         yaw = np.broadcast_to(np.asarray(yaw_ref, dtype=float), (n,)).copy()
         if not np.all(np.isfinite(yaw)):
@@ -285,6 +290,9 @@ class CompiledFlightKernel:
         overwrites, and the clip count)."""
         self._require_reference()
         n = self.n_vehicles
+        if np.shape(qpos_rows) != (n, 7) or np.shape(qvel_rows) != (n, 6):
+            raise ValueError(f"CompiledFlightKernel.thrusts_from_state: shapes must be ({n}, 7) "
+                             f"and ({n}, 6), got {np.shape(qpos_rows)} and {np.shape(qvel_rows)}")
         qpos = np.ascontiguousarray(qpos_rows, dtype=float).reshape(n * 7)
         qvel = np.ascontiguousarray(qvel_rows, dtype=float).reshape(n * 6)
         index = np.vstack(((7 * np.arange(n))[None] + np.arange(7)[:, None],
@@ -302,15 +310,29 @@ class CompiledFlightKernel:
         (N, 4) (e.g. a view of ``data.ctrl``) is overwritten by every call of
         the returned callable, which returns the clip count. Valid after the
         first :meth:`set_reference`; later references take effect at once.
+
+        The compiled code does not check bounds, so the addresses are checked
+        here, once: integers inside qpos and qvel.
         """
         self._require_reference()
         n = self.n_vehicles
-        index = np.ascontiguousarray(np.vstack((qpos_index, qvel_index)), dtype=np.int64)
-        if index.shape != (13, n) or thrusts_out.shape != (n, 4):
+        if (np.shape(qpos_index) != (7, n) or np.shape(qvel_index) != (6, n)
+                or thrusts_out.shape != (n, 4)):
             raise ValueError(f"CompiledFlightKernel.bind: index shapes must be (7, {n}) and "
                              f"(6, {n}) and thrusts_out ({n}, 4), got {np.shape(qpos_index)}, "
                              f"{np.shape(qvel_index)} and {thrusts_out.shape}")
+        for name, rows, size in (("qpos_index", qpos_index, qpos.size),
+                                 ("qvel_index", qvel_index, qvel.size)):
+            rows = np.asarray(rows)
+            if rows.dtype.kind not in "iu" or rows.min() < 0 or rows.max() >= size:
+                raise ValueError(f"CompiledFlightKernel.bind: {name} must be integers in "
+                                 f"[0, {size}), got {rows.dtype} in [{rows.min()}, {rows.max()}]")
+        index = np.ascontiguousarray(np.vstack((qpos_index, qvel_index)), dtype=np.int64)
         law, reference, constants = compiled_flight_law, self._reference, self._constants
+        # Compile now for these argument types if the warm-up's do not match
+        # (e.g. a strided output), so that the first call is not a compilation.
+        law.compile(tuple(numba.typeof(a) for a in (qpos, qvel, index, reference, constants,
+                                                    thrusts_out)))
 
         def thrusts_into_output() -> int:
             return law(qpos, qvel, index, reference, constants, thrusts_out)
@@ -333,7 +355,7 @@ def resolve_flight_kernel(name: str) -> str:
     if name == "auto":
         return "compiled" if COMPILED_AVAILABLE else "numpy"
     if name == "compiled" and not COMPILED_AVAILABLE:
-        raise ValueError("flight_kernel: 'compiled' needs numba (pip install 'mjsim[fast]'); "
+        raise ValueError(f"flight_kernel: 'compiled' needs numba ({INSTALL_HINT}); "
                          "'numpy' runs without it")
     return name
 

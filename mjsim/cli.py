@@ -94,11 +94,12 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 def _flight_kernel(name: str) -> str:
     """The --flight-kernel value (argparse has checked the name), refused when it cannot run."""
-    from controllers.flight_compiled import COMPILED_AVAILABLE
+    from controllers.flight_compiled import COMPILED_AVAILABLE, INSTALL_HINT
 
     if name == "compiled" and not COMPILED_AVAILABLE:
         raise InputError("--flight-kernel: 'compiled' needs numba, which is not installed "
-                         "(pip install 'mjsim[fast]'); 'numpy' and 'auto' run without it")
+                         f"or is disabled by NUMBA_DISABLE_JIT ({INSTALL_HINT}); 'numpy' and "
+                         "'auto' run without it")
     return name
 
 
@@ -181,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     def flight_kernel_arg(p: argparse.ArgumentParser) -> None:
         p.add_argument("--flight-kernel", choices=("auto", "numpy", "compiled"), default="auto",
                        help="flight law at every physics step: numpy, or compiled with numba "
-                            "(pip install 'mjsim[fast]'); auto: compiled when installed")
+                            "(the [fast] extra); auto: compiled when installed")
 
     p = sub.add_parser("kinematic", help="fly the kinematic model (eq. (1)) and write figures")
     scenario_arg(p)

@@ -599,8 +599,9 @@ def _check_worker_code(client: Any, scheduler: str) -> None:
     for worker, digest in sorted(digests.items()):
         if digest != here:
             raise SweepInputError(f"--scheduler: worker {worker} of {scheduler!r} runs other "
-                                  f"code (source {digest[:12]}, here {here[:12]}); install the "
-                                  "same mjsim on every worker")
+                                  f"code or another flight-kernel build (source {digest[:12]}, "
+                                  f"here {here[:12]}); install the same mjsim, with or without "
+                                  "the [fast] extra as here, on every worker")
 
 
 @contextmanager

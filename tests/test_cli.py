@@ -42,6 +42,7 @@ OPTION_CASES = [
     ("payload-negative", ["fly", "--payload-mass", "-0.5"], "--payload-mass"),
     ("payload-inf", ["fly", "--payload-mass", "inf"], "--payload-mass"),
     ("compensation", ["fly", "--compensation", "magic"], "--compensation"),
+    ("flight-kernel", ["fly", "--flight-kernel", "cuda"], "--flight-kernel"),
     ("unknown-command", ["hover"], "invalid choice: 'hover'"),
     ("missing-out", ["kinematic"], "--out"),
 ]

@@ -9,6 +9,7 @@ and what happens without numba (in a subprocess that hides it).
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -85,11 +86,14 @@ def test_scalar_saturation_matches_the_mixer() -> None:
 
 
 @needs_numba
-def test_compiled_code_matches_its_python_source() -> None:
-    """The numba build of flight_law against the same function run by CPython:
-    same IEEE operations, so they differ only where libm and CPython round
-    differently (hypot), ~1 ulp: 1e-13 relative. Far from hover, so that the
-    saturation branch runs too."""
+def test_compiled_code_matches_its_python_source(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The numba build of flight_law against the same source run by CPython
+    (saturate_vehicle too: flight_law calls it by its global name, which is
+    swapped back to the Python function here): same IEEE operations, so they
+    differ only where libm and CPython round differently (hypot), ~1 ulp:
+    1e-13 relative. This checks the compilation (types, error model, no
+    fastmath), not the law, which tests/test_flight.py holds to compute().
+    Far from hover, so that the saturation branch runs too."""
     n = 4
     kernel = CompiledFlightKernel(_controller(n), np.array([0.0, 1.0, -2.0, 3.0]))
     kernel.set_reference(np.array([[0.5, -0.2], [0.0, 0.3], [-0.4, 0.1], [1.0, 1.0]]),
@@ -105,8 +109,11 @@ def test_compiled_code_matches_its_python_source() -> None:
             compiled, python = np.zeros((n, 4)), np.zeros((n, 4))
             c1 = flight_compiled.compiled_flight_law(qpos, qvel, index, kernel._reference,
                                                      kernel._constants, compiled)
-            c2 = flight_compiled.flight_law(qpos, qvel, index, kernel._reference,
-                                            kernel._constants, python)
+            with monkeypatch.context() as patch:
+                patch.setattr(flight_compiled, "saturate_vehicle",
+                              flight_compiled.saturate_vehicle.py_func)
+                c2 = flight_compiled.flight_law(qpos, qvel, index, kernel._reference,
+                                                kernel._constants, python)
             assert c1 == c2
             counts += c1
             np.testing.assert_allclose(compiled, python, rtol=1e-13, atol=1e-13)
@@ -123,12 +130,16 @@ def test_non_finite_state_gives_non_finite_thrusts_like_the_numpy_kernel() -> No
     ctrl = _controller(2)
     qpos = np.array([[0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, np.nan, 1.0, 0.0, 0.0, 0.0]])
     qvel = np.zeros((2, 6))
-    for kernel in (ctrl.fast_kernel(0.0), CompiledFlightKernel(ctrl, 0.0)):
+    thrusts = {}
+    for name, kernel in (("numpy", ctrl.fast_kernel(0.0)),
+                         ("compiled", CompiledFlightKernel(ctrl, 0.0))):
         kernel.set_reference(np.zeros((2, 2)), np.ones(2))
-        thrusts, count = kernel.thrusts_from_state(qpos, qvel)
+        thrusts[name], count = kernel.thrusts_from_state(qpos, qvel)
         assert count == 0
-        assert np.all(np.isnan(thrusts[1]))
-    np.testing.assert_allclose(thrusts[0], ctrl.feedforward_mass * 9.81 / 4, rtol=1e-12)
+        assert np.all(np.isnan(thrusts[name][1]))
+    np.testing.assert_allclose(thrusts["compiled"][0], ctrl.feedforward_mass * 9.81 / 4,
+                               rtol=1e-12)
+    assert np.all(np.isnan(thrusts["numpy"][0]))
 
 
 @needs_numba
@@ -147,6 +158,42 @@ def test_compiled_kernel_interface() -> None:
     with pytest.raises(ValueError, match="thrusts_out"):
         kernel.bind(np.zeros(14), np.zeros(12), np.zeros((7, 2), int), np.zeros((6, 2), int),
                     np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="shapes"):
+        kernel.thrusts_from_state(level.T, np.zeros((2, 6)))
+    # The compiled code does not check bounds, so bind() does: one past the end,
+    # a negative address and float addresses are refused.
+    good_qpos, good_qvel = np.arange(14).reshape(2, 7).T, np.arange(12).reshape(2, 6).T
+    for qpos_index, qvel_index, fragment in ((good_qpos, good_qvel + 1, "qvel_index"),
+                                             (good_qpos - 1, good_qvel, "qpos_index"),
+                                             (good_qpos * 1.0, good_qvel, "qpos_index")):
+        with pytest.raises(ValueError, match=fragment):
+            kernel.bind(np.zeros(14), np.zeros(12), qpos_index, qvel_index, np.zeros((2, 4)))
+
+
+@needs_numba
+def test_bind_reads_scattered_addresses_and_writes_only_its_output() -> None:
+    """Vehicles stored in reverse order with their qpos entries interleaved and
+    their qvel rows permuted among junk (1e6), written into a strided view
+    with sentinels around it: the same thrusts and count as thrusts_from_state
+    on the gathered rows (bit for bit: the same compiled code and inputs)."""
+    n = 3
+    ctrl = _controller(n)
+    kernel = CompiledFlightKernel(ctrl, np.array([0.3, -1.0, 2.0]))
+    kernel.set_reference(np.array([[0.4, 0.1], [-0.2, 0.0], [0.0, 0.6]]), np.full(n, 1.2))
+    rng = np.random.default_rng(17)
+    qpos_rows, qvel_rows = _random_state(rng, n, 1.0)
+    qpos, qvel = np.full(40, 1e6), np.full(33, 1e6)
+    qpos_index = (3 + n * np.arange(7)[:, None] + np.arange(n)[None, ::-1])  # interleaved
+    qvel_index = rng.permutation(33)[:6 * n].reshape(6, n)
+    qpos[qpos_index] = qpos_rows.T
+    qvel[qvel_index] = qvel_rows.T
+    buffer = np.full((n, 9), -7.0)
+    out = buffer[:, 1:9:2]  # strided (n, 4) view
+    count = kernel.bind(qpos, qvel, qpos_index, qvel_index, out)()
+    expected, expected_count = kernel.thrusts_from_state(qpos_rows, qvel_rows)
+    np.testing.assert_array_equal(out, expected)
+    assert count == expected_count
+    assert np.all(buffer[:, 0:9:2] == -7.0)
 
 
 def test_kernel_names_resolve(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -176,8 +223,22 @@ def test_without_numba_everything_falls_back_to_numpy(tmp_path: Path) -> None:
         "import sys; sys.modules['numba'] = None\n"  # import numba -> ImportError
         "from controllers import flight_compiled as fc\n"
         "assert not fc.COMPILED_AVAILABLE and fc.compiled_flight_law is None\n"
+        "assert fc.flight_kernel_build() == 'numpy'\n"
+        "from controllers.flight import FlightController, FlightGains\n"
+        "from controllers.vehicle import QuadrotorParams\n"
+        "gains = FlightGains('none', 8, 25, 10, 900, 60, 25, 10, 0.5)\n"
+        "try:\n"
+        "    fc.CompiledFlightKernel(FlightController(QuadrotorParams(), gains))\n"
+        "    raise AssertionError('no error')\n"
+        "except RuntimeError as err:\n"
+        "    assert 'needs numba' in str(err)\n"
         "from mjsim.physics import PhysicsOptions, run_physics\n"
         "from mjsim.scenario import load_scenario\n"
+        "try:\n"
+        "    PhysicsOptions(flight_kernel='compiled')\n"
+        "    raise AssertionError('no error')\n"
+        "except ValueError as err:\n"
+        "    assert str(err).startswith('flight_kernel:') and 'needs numba' in str(err)\n"
         "log = run_physics(load_scenario(), PhysicsOptions(duration=0.2, record_state=False))\n"
         "assert str(log.extra['flight_kernel']) == 'numpy', log.extra['flight_kernel']\n"
         "from mjsim.cli import main\n"
@@ -189,3 +250,16 @@ def test_without_numba_everything_falls_back_to_numpy(tmp_path: Path) -> None:
     assert done.stderr.count("\n") == 1 and "--flight-kernel" in done.stderr, done.stderr
     assert "needs numba" in done.stderr
     assert not (tmp_path / "o").exists()
+
+
+@needs_numba
+def test_disabled_jit_is_not_reported_as_compiled() -> None:
+    """NUMBA_DISABLE_JIT=1 makes numba run the plain Python law (~40 us a call);
+    "auto" must then pick the numpy kernel instead of recording "compiled"."""
+    script = ("from controllers import flight_compiled as fc\n"
+              "assert not fc.COMPILED_AVAILABLE\n"
+              "assert fc.resolve_flight_kernel('auto') == 'numpy'\n")
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120, check=False,
+                          env={**os.environ, "NUMBA_DISABLE_JIT": "1"})
+    assert done.returncode == 0, done.stderr

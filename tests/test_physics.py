@@ -160,6 +160,7 @@ def test_clearance_metric_matches_an_independent_brute_force(paper_short_run) ->
     assert np.all(worst >= metric - 1e-9)
     assert np.all(worst - metric <= 0.1 * 1.2 + 1e-3)
 
+
 def test_thrust_only_through_rotor_actuators(paper_short_run) -> None:
     """No mocap bodies, and the scene has one actuator per rotor and no other."""
     from mjsim.physics import Plant

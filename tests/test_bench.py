@@ -1,0 +1,30 @@
+"""``mjsim bench``'s physics comparison on a short run: what it reports must be
+what it measured (an independent replay, its samples, its own medians)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.flight_compiled import COMPILED_AVAILABLE, flight_kernel_build
+from mjsim.bench import PHYSICS_REPEATS, physics_bench
+from mjsim.scenario import load_scenario
+
+
+@pytest.mark.parametrize("kernel", ["numpy", pytest.param("compiled", marks=pytest.mark.skipif(
+    not COMPILED_AVAILABLE, reason="numba (the [fast] extra) is not installed"))])
+def test_physics_bench_replays_the_run_exactly_and_reports_its_samples(kernel: str) -> None:
+    scenario = load_scenario().with_overrides(**{"sim.duration": 0.3})
+    result = physics_bench(scenario, kernel)
+    # The open-loop replay of the recorded rotor commands ends on the run's
+    # exact state: same model, same states, rotor actuators only.
+    assert result["bare_replay_max_qpos_diff"] == 0.0
+    assert result["physics_steps"] == 300
+    assert result["flight_kernel"] == flight_kernel_build(kernel)
+    runs, bares = result["physics_run_wall_s_samples"], result["bare_step_wall_s_samples"]
+    assert len(runs) == len(bares) == PHYSICS_REPEATS
+    assert result["physics_run_wall_s"] == float(np.median(runs))
+    assert result["physics_overhead_ratio"] == float(np.median(np.divide(runs, bares)))
+    assert result["real_time_factor"] == pytest.approx(0.3 / result["physics_run_wall_s"])
+    assert result["qp_failures"] == 0
+    assert result["physics_qp_solves"] == 31
