@@ -219,7 +219,7 @@ class CompiledFlightKernel:
         yaw_ref: Held heading per vehicle [rad], scalar or shape (N,).
 
     Raises:
-        RuntimeError: if numba is not installed.
+        RuntimeError: if numba is not installed (or NUMBA_DISABLE_JIT is set).
         ValueError: for a non-finite yaw_ref.
     """
 

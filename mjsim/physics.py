@@ -4,8 +4,9 @@ Per physics step (dt = ``sim.timestep``) the flight controller maps the
 held velocity command to rotor thrusts, which enter MuJoCo only through the
 rotor actuators (``data.ctrl``); the law runs as the numpy kernel or, with
 numba installed, compiled (``PhysicsOptions.flight_kernel``; the two agree
-to rounding, and the log records which one flew). Every ``control_substeps`` steps the QP is
-solved and its output held (zero-order hold), either on the hardpoints' xy
+to rounding, and the log records which one flew). Every
+``control_substeps`` steps the QP is solved and its output held
+(zero-order hold), either on the hardpoints' xy
 (``safety.guidance_input = "measured"``, the default, and ``--paper-exact``;
 the command is then the QP output plus the velocity integral of
 controllers/velocity_integral.py) or on a kinematic reference formation
