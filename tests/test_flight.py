@@ -400,7 +400,8 @@ def test_fast_kernel_matches_compute(gains, regime, kernel_name):
     1.5e-15 of it, 3e-14 N).
     The saturated re-allocation is a Lipschitz function of B^-1 w away from
     its measure-zero branch switches, so the same bound holds there. The
-    compiled law sums fewer terms per thrust (measured: 1.1e-15 of the bound).
+    compiled law sums fewer terms per thrust (measured: 1.1e-15 of max(T_max,
+    max|B^-1 w|) over 1800 calls).
     """
     rng = np.random.default_rng(20 + list(REGIMES).index(regime))
     n = 4
