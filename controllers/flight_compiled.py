@@ -55,8 +55,10 @@ COMPILED_AVAILABLE = numba is not None and not numba.config.DISABLE_JIT
 """True when numba is importable and compiles (``NUMBA_DISABLE_JIT=1`` would
 run the law as plain Python, ~40 us a call), i.e. ``"compiled"`` can run."""
 
-INSTALL_HINT = "pip install -e '.[fast]' in the repository"
-"""How to get numba, for error messages."""
+COMPILED_UNAVAILABLE = ("'compiled' needs numba, which is not installed or is disabled by "
+                        "NUMBA_DISABLE_JIT (pip install -e '.[fast]' in the repository); "
+                        "'numpy' runs without it")
+"""Why ``"compiled"`` cannot run here; the errors that refuse it say this."""
 
 FLIGHT_KERNELS = ("auto", "numpy", "compiled")
 """Accepted kernel names; ``"auto"`` is ``"compiled"`` when available, else ``"numpy"``."""
@@ -225,8 +227,7 @@ class CompiledFlightKernel:
 
     def __init__(self, controller: FlightController, yaw_ref: float | np.ndarray = 0.0) -> None:
         if compiled_flight_law is None:
-            raise RuntimeError(f"flight_kernel: 'compiled' needs numba ({INSTALL_HINT}); "
-                               "'numpy' runs without it")
+            raise RuntimeError(f"flight_kernel: {COMPILED_UNAVAILABLE}")
         n = controller.n_vehicles
         yaw = np.broadcast_to(np.asarray(yaw_ref, dtype=float), (n,)).copy()
         if not np.all(np.isfinite(yaw)):
@@ -355,8 +356,7 @@ def resolve_flight_kernel(name: str) -> str:
     if name == "auto":
         return "compiled" if COMPILED_AVAILABLE else "numpy"
     if name == "compiled" and not COMPILED_AVAILABLE:
-        raise ValueError(f"flight_kernel: 'compiled' needs numba ({INSTALL_HINT}); "
-                         "'numpy' runs without it")
+        raise ValueError(f"flight_kernel: {COMPILED_UNAVAILABLE}")
     return name
 
 

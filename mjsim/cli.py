@@ -94,12 +94,12 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 def _flight_kernel(name: str) -> str:
     """The --flight-kernel value (argparse has checked the name), refused when it cannot run."""
-    from controllers.flight_compiled import COMPILED_AVAILABLE, INSTALL_HINT
+    from controllers.flight_compiled import COMPILED_UNAVAILABLE, resolve_flight_kernel
 
-    if name == "compiled" and not COMPILED_AVAILABLE:
-        raise InputError("--flight-kernel: 'compiled' needs numba, which is not installed "
-                         f"or is disabled by NUMBA_DISABLE_JIT ({INSTALL_HINT}); 'numpy' and "
-                         "'auto' run without it")
+    try:
+        resolve_flight_kernel(name)
+    except ValueError:
+        raise InputError(f"--flight-kernel: {COMPILED_UNAVAILABLE}") from None
     return name
 
 

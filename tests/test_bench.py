@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from kernel_params import KERNELS
 
-from controllers.flight_compiled import COMPILED_AVAILABLE, flight_kernel_build
+from controllers.flight_compiled import flight_kernel_build
 from mjsim.bench import PHYSICS_REPEATS, physics_bench
 from mjsim.scenario import load_scenario
 
 
-@pytest.mark.parametrize("kernel", ["numpy", pytest.param("compiled", marks=pytest.mark.skipif(
-    not COMPILED_AVAILABLE, reason="numba (the [fast] extra) is not installed"))])
+@pytest.mark.parametrize("kernel", KERNELS)
 def test_physics_bench_replays_the_run_exactly_and_reports_its_samples(kernel: str) -> None:
     scenario = load_scenario().with_overrides(**{"sim.duration": 0.3})
     result = physics_bench(scenario, kernel)

@@ -13,6 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from kernel_params import KERNELS
 
 from controllers.flight import (
     MIN_LIFT_FRACTION,
@@ -20,7 +21,7 @@ from controllers.flight import (
     FlightGains,
     rotation_from_quaternion,
 )
-from controllers.flight_compiled import COMPILED_AVAILABLE, make_flight_kernel
+from controllers.flight_compiled import make_flight_kernel
 from controllers.mixer import Mixer
 from controllers.vehicle import GRAVITY, QuadrotorParams
 
@@ -377,10 +378,6 @@ def random_case(rng: np.random.Generator, n: int, regime: str) -> dict[str, np.n
         "yaw_ref": heading + rng.normal(scale=dyaw, size=n),
         "a_ref": rng.normal(scale=accel, size=(n, 2)),
     }
-
-
-KERNELS = ["numpy", pytest.param("compiled", marks=pytest.mark.skipif(
-    not COMPILED_AVAILABLE, reason="numba (the [fast] extra) is not installed"))]
 
 
 @pytest.mark.parametrize("kernel_name", KERNELS)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kernel_params import needs_numba
 
 from controllers import flight_compiled
 from controllers.flight import FastFlightKernel, FlightController, FlightGains
@@ -30,8 +31,6 @@ from controllers.flight_compiled import (
 from controllers.mixer import Mixer
 from controllers.vehicle import QuadrotorParams
 
-needs_numba = pytest.mark.skipif(not COMPILED_AVAILABLE,
-                                 reason="numba (the [fast] extra) is not installed")
 PARAMS = QuadrotorParams()
 GAINS = FlightGains(compensation="feedforward", velocity_gain=8.0, altitude_kp=25.0,
                     altitude_kd=10.0, attitude_kp=900.0, attitude_kd=60.0, yaw_kp=25.0,

@@ -12,10 +12,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from kernel_params import KERNELS, needs_numba
 
 from controllers.cbf_qp import CbfQp
 from controllers.flight import FlightController
-from controllers.flight_compiled import COMPILED_AVAILABLE
 from controllers.geometry import EDGES
 from controllers.vehicle import QuadrotorParams
 from mjsim.guidance import qp_params
@@ -24,8 +24,6 @@ from mjsim.physics import PhysicsOptions, flight_gains, run_physics
 from mjsim.scenario import load_scenario
 
 SCENE = Path(__file__).resolve().parents[1] / "models" / "quadrotor" / "scene.xml"
-needs_numba = pytest.mark.skipif(not COMPILED_AVAILABLE,
-                                 reason="numba (the [fast] extra) is not installed")
 
 
 class SingleVehicle:
@@ -173,7 +171,7 @@ def test_thrust_only_through_rotor_actuators(paper_short_run) -> None:
     assert not np.any(plant.data.xfrc_applied)
 
 
-@pytest.mark.parametrize("kernel", ["numpy", pytest.param("compiled", marks=needs_numba)])
+@pytest.mark.parametrize("kernel", KERNELS)
 def test_physics_run_is_bit_identical_when_repeated(kernel: str) -> None:
     scenario = load_scenario()
     first = run_physics(scenario, PhysicsOptions(duration=1.0, flight_kernel=kernel))
