@@ -51,13 +51,16 @@ _JAC_COLS = np.array([[2 * i, 2 * i + 1, 2 * j, 2 * j + 1] for i, j in EDGES]).r
 
 
 def run_kinematic(scenario: Scenario, duration: float | None = None,
-                  with_safety: bool = False, qp: CbfQp | None = None) -> RunLog:
+                  with_safety: bool = False, qp: CbfQp | None = None, *,
+                  paper_exact: bool = False) -> RunLog:
     """Fly ``scenario`` on the kinematic model.
 
     Args:
         duration: Simulated time [s]; the scenario's by default.
         with_safety: Apply the scenario's [safety] margins (used for the
-            physics run's kinematic twin); False is eq. (19) as printed.
+            physics run's kinematic twin); False keeps the printed radii.
+        paper_exact: Eq. (19) exactly as printed (``mjsim kinematic
+            --paper-exact``), without the sampled-data safety layer.
         qp: A prepared controller (tests inject one); built from the
             scenario when None.
     Returns:

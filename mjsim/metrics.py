@@ -5,6 +5,7 @@ Every key is in SI units; the names are the public contract (see README).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -160,10 +161,52 @@ def physics_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
     }
 
 
+ALTITUDE_LOSS_M = 0.25
+"""A physics run whose hardpoints left their altitude by more than this did
+not carry the payload (it sank or fell); it is not safe [m]."""
+
+
+def min_clearance(metrics: dict[str, Any]) -> float:
+    """Smallest payload-obstacle clearance of a run [m]: over the obstacles
+    and, when the run has it, over ``intersample_clearance_min_m`` (between
+    samples); +inf without obstacles."""
+    values = list(metrics.get("obstacle_clearance_min_m") or [])
+    values += list(metrics.get("intersample_clearance_min_m") or [])
+    return min(values) if values else math.inf
+
+
 def is_safe(metrics: dict[str, Any]) -> bool:
-    """No collision and every obstacle clearance > 0."""
-    return metrics.get("collisions", 0) == 0 and all(
-        c > 0 for c in metrics["obstacle_clearance_min_m"])
+    """The one definition of a safe run, for exit codes, sweeps and campaigns.
+
+    Safe: the run stayed stable (an unstable run stopped early, so its
+    clearances prove nothing), had no contact onset between a vehicle or
+    boom and an obstacle, every payload clearance is > 0 at the samples and
+    between them (:func:`min_clearance`), and every hardpoint stayed within
+    :data:`ALTITUDE_LOSS_M` of its altitude (a formation that sank to the
+    floor touched no obstacle but did not fly).
+    """
+    return (not metrics.get("unstable", False)
+            and metrics.get("collisions", 0) == 0
+            and min_clearance(metrics) > 0
+            and metrics.get("altitude_error_max_m", 0.0) <= ALTITUDE_LOSS_M)
+
+
+OUTCOMES = ("arrived", "deadlock", "not_arrived", "unsafe", "unstable")
+"""Verdicts of one run, worst first in :func:`outcome`'s order of checks."""
+
+
+def outcome(metrics: dict[str, Any]) -> str:
+    """The run's verdict, one of :data:`OUTCOMES`: ``unstable`` (MuJoCo blew
+    up), else ``unsafe`` (not :func:`is_safe`; also when it deadlocked),
+    else ``deadlock`` (Section V's local equilibrium), else ``arrived``
+    (converged) or ``not_arrived`` (still on its way when the run ended)."""
+    if metrics.get("unstable", False):
+        return "unstable"
+    if not is_safe(metrics):
+        return "unsafe"
+    if metrics["deadlock"]:
+        return "deadlock"
+    return "arrived" if metrics["converged"] else "not_arrived"
 
 
 def summary_lines(metrics: dict[str, Any]) -> list[str]:

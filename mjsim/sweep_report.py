@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mjsim.metrics import is_safe
+from mjsim.metrics import ALTITUDE_LOSS_M, is_safe
 from mjsim.runlog import atomic_write_bytes
 
 if TYPE_CHECKING:
@@ -20,21 +20,10 @@ TABLE_HEADER = ("| mass [kg] | status | safe | min clearance [m] | collisions "
                 "| rotor saturation [%] | altitude error max [m] |")
 
 
-ALTITUDE_LOSS_M = 0.25
-"""A run whose hardpoints left their altitude by more than this did not carry
-the payload (it sank or fell); it is not counted as safe [m]."""
-
-
 def run_is_safe(outcome: RunOutcome) -> bool:
-    """Finished, stable, no collision, every obstacle clearance > 0, altitude held.
-
-    An unstable run stopped early, so its clearances prove nothing; a formation
-    that sank to the floor under its payload touched no obstacle but did not
-    fly: neither is safe.
-    """
-    m = outcome.metrics
-    return (outcome.status == "ok" and m is not None and not m.get("unstable") and is_safe(m)
-            and m.get("altitude_error_max_m", 0.0) <= ALTITUDE_LOSS_M)
+    """Finished and :func:`mjsim.metrics.is_safe` (stable, no collision,
+    every clearance > 0, altitude held)."""
+    return outcome.status == "ok" and outcome.metrics is not None and is_safe(outcome.metrics)
 
 
 def _min_clearance(m: dict[str, Any]) -> float:
