@@ -44,8 +44,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg.lapack import dposv as _dposv
 
-from controllers.geometry import EDGES
+from controllers.geometry import EDGES, closest_boundary_point, shape_barrier
 from controllers.osqp_session import SOLVED, USABLE_STATUS, OsqpSession, OsqpSolution
+from controllers.sampled_data import ZohBounds, safe_input_scale
 
 OSQP_SETTINGS = {
     "eps_abs": 5e-7,
@@ -131,6 +132,13 @@ class QpParams:
             eq. (18) as printed. The cubic alone has zero slope at h = 0, so a
             velocity disturbance d holds the state at h = -(d / gamma)^(1/3)
             inside the boundary; with kappa the offset is about -d / kappa.
+        sampled_data_period: T [s] of the zero-order hold the input is held
+            for; > 0 adds the sampled-data bound (h - c) / T to the obstacle
+            and vehicle rows and certifies each input over the period
+            (:mod:`controllers.sampled_data`). 0 is eq. (19) as printed.
+        projection_allowance: Include the edge projection's step in c (the
+            kinematic runner projects after each period; a physics plant
+            does not).
     """
 
     edge_length: float
@@ -150,6 +158,8 @@ class QpParams:
     edge_stabilization: float = 0.0
     vehicle_radius: float = 0.0
     barrier_linear_gain: float = 0.0
+    sampled_data_period: float = 0.0
+    projection_allowance: bool = True
 
     @property
     def num_obstacles(self) -> int:
@@ -172,6 +182,10 @@ class QpResult:
         h_obstacle: h_lambda*_m = |p_lambda*,o| - R_o, (M,) [m], with the
             radii the QP used.
         h_shape: h_s of eq. (6) [m^2].
+        zoh_scale: alpha in [0, 1] by which the sampled-data certificate
+            scaled the input (1: unchanged; always 1 without it).
+        relaxed: The sampled-data rows' bounds were raised to 0 for this
+            step, because the QP had no solution with them.
     """
 
     u: np.ndarray
@@ -183,6 +197,8 @@ class QpResult:
     lambda_points: np.ndarray
     h_obstacle: np.ndarray
     h_shape: float
+    zoh_scale: float = 1.0
+    relaxed: bool = False
 
 
 @dataclass
@@ -281,6 +297,10 @@ class CbfQp:
         self._obstacles = [(float(c[0]), float(c[1]), float(r))
                            for c, r in zip(self._centers, self._radii)]
         self._vehicle_obstacles = [(x, y, r + params.vehicle_radius) for x, y, r in self._obstacles]
+        self._zoh = (ZohBounds.for_box(params.u_max, params.edge_length, params.sampled_data_period)
+                     if params.sampled_data_period > 0 else None)
+        self._barrier_rows = np.arange(self.row_obstacles.start, self.row_vehicles.stop)
+        self._relaxed_upper: list[float] = []  # the barrier rows' bounds with u = 0 feasible
         # Every row as an upper bound, G x <= h (the active-set methods'
         # form): rows 0..m-1 are A x <= upper, the last 8 are -u <= u_max,
         # the box's lower sides (the only two-sided inequality rows, and
@@ -315,6 +335,8 @@ class CbfQp:
         working set of :meth:`_active_set`."""
         self._use_public_api = use_public_api
         self._hot_start = hot_start
+        self._vehicle_h = [math.inf] * n_vehicle
+        """The vehicle rows' h at the last assembled state, (4 M) [m]."""
 
         p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
         self._p_diag = p_diag
@@ -327,6 +349,8 @@ class CbfQp:
         self.resetups = 0
         self.hot_starts = 0
         self.solves = 0
+        self.relaxations = 0
+        self.scaled_steps = 0
 
     # ------------------------------------------------------------- assembly
 
@@ -375,7 +399,7 @@ class CbfQp:
         # Shape barrier, eq. (7).
         dx, dy = x1 - x3, y1 - y3
         d13 = sqrt(dx * dx + dy * dy)
-        h_s = (d13 - prm.delta_min) * (prm.delta_max - d13)
+        h_s = shape_barrier(d13, prm.delta_min, prm.delta_max)
         g = -(prm.delta_min + prm.delta_max - 2.0 * d13) / d13
         vals += (g * dx, g * dy, -g * dx, -g * dy)
         # Cap (see below): |A_r|_1 u_max + 1.
@@ -396,17 +420,15 @@ class CbfQp:
 
         # Obstacle rows, eq. (18), one per obstacle at its lambda*-point.
         gamma, kappa = prm.gamma, prm.barrier_linear_gain
+        zoh = self._zoh
+        if zoh is not None:
+            period = zoh.period
+            e_p = zoh.projection_allowance(d13) if prm.projection_allowance else 0.0
+            relaxed = self._relaxed_upper
+            relaxed.clear()
         lam: list[float] = []  # per obstacle: 4 weights, the point (2), h
         for ox, oy, radius in self._obstacles:
-            best, best_r, best_t, best_x, best_y = math.inf, 0, 0.0, x1, y1  # (NaN input)
-            for r, (xi, yi, ex, ey, n2) in enumerate(edges):
-                # segment p_i - t (p_i - p_j), t in [0, 1]
-                t = ((ox - xi) * ex + (oy - yi) * ey) / -n2
-                t = 0.0 if t < 0.0 else (min(t, 1.0))
-                px, py = xi - t * ex, yi - t * ey
-                dist2 = (px - ox) * (px - ox) + (py - oy) * (py - oy)
-                if dist2 < best:
-                    best, best_r, best_t, best_x, best_y = dist2, r, t, px, py
+            best, best_r, best_t, best_x, best_y = closest_boundary_point(edges, ox, oy)
             w = [0.0, 0.0, 0.0, 0.0]
             i, j = _EDGE_PAIRS[best_r]
             w[i] = 1.0 - best_t
@@ -420,19 +442,29 @@ class CbfQp:
             vals += (-w[0] * nx, -w[0] * ny, -w[1] * nx, -w[1] * ny,
                      -w[2] * nx, -w[2] * ny, -w[3] * nx, -w[3] * ny)
             # The weights sum to 1, so |A_r|_1 = |nx| + |ny|.
-            upper.append(min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0))
+            bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
+            if zoh is not None:  # sampled-data bound (module sampled_data)
+                sampled = (h - zoh.rotation_margin(dist) - e_p) / period
+                relaxed.append(min(bound, max(sampled, 0.0)))
+                bound = min(bound, sampled)
+            upper.append(bound)
 
         # Per-vehicle footprint barriers (safety extension).
         if self._vehicle_rows:
-            for ox, oy, clear in self._vehicle_obstacles:
+            for m_index, (ox, oy, clear) in enumerate(self._vehicle_obstacles):
                 for k in range(4):
                     dx, dy = xs[k] - ox, ys[k] - oy
                     dist = sqrt(dx * dx + dy * dy)
                     nx, ny = dx / dist, dy / dist
                     vals += (-nx, -ny)
                     h = dist - clear
-                    upper.append(min(gamma * h ** 3 + kappa * h,
-                                     (abs(nx) + abs(ny)) * u_max + 1.0))
+                    self._vehicle_h[k + 4 * m_index] = h
+                    bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
+                    if zoh is not None:  # exact between samples: |p + t u - o| is convex in t
+                        sampled = (h - e_p) / period
+                        relaxed.append(min(bound, max(sampled, 0.0)))
+                        bound = min(bound, sampled)
+                    upper.append(bound)
 
         # A row without a slack cannot exceed |A_r|_1 u_max inside the box, so
         # capping its bound there (the min() above) leaves the feasible set
@@ -476,11 +508,40 @@ class CbfQp:
         documented fallback u = 0 is returned (hover: Theorem 4's
         always-feasible input), ``fallback`` is set and :attr:`failures` is
         incremented.
+
+        With ``sampled_data_period`` > 0 two steps follow (see
+        :mod:`controllers.sampled_data`): if the QP has no certified solution
+        with the sampled-data bounds, it is solved again with those bounds
+        raised to 0 (u = 0 then meets every barrier row: Theorem 4), counted
+        in :attr:`relaxations`; and the input is scaled by the certificate
+        :func:`~controllers.sampled_data.safe_input_scale`, so that every
+        barrier holds on the whole held period (``QpResult.zoh_scale``,
+        :attr:`scaled_steps`).
         """
         block, h_s = self._assemble(p)
         self.solves += 1
         if not math.isfinite(float(p.sum())):  # NaN or inf: rows OSQP cannot take
             return self._rejected(block, h_s, "non-finite state")
+        x, status, iterations = self._solve_assembled()
+        relaxed = False
+        if x is None and self._zoh is not None and self._relax():
+            relaxed = True
+            self.relaxations += 1
+            x, status, more = self._solve_assembled()
+            iterations += more
+        if x is None:
+            self.failures += 1
+        result = self._result(x, status, iterations, block, h_s)
+        result.relaxed = relaxed
+        if self._zoh is not None and x is not None:
+            result.zoh_scale = self._certify(p, result)
+        return result
+
+    def _solve_assembled(self) -> tuple[np.ndarray | None, str, int]:
+        """The hot start, then the OSQP chain, on the assembled rows.
+
+        Returns (x, status, ADMM iterations); x is None when nothing could
+        be certified."""
         previous = self._previous_working_set() if self._hot_start else None
         if previous is not None:
             try:
@@ -490,7 +551,7 @@ class CbfQp:
             if refined is not None:
                 x, self._previous_active = refined
                 self.hot_starts += 1
-                return self._result(x, HOT_START_STATUS, 0, block, h_s)
+                return x, HOT_START_STATUS, 0
         # A set the hot start just rejected fails again on the same rows.
         retry_previous = previous is None
         if self._solver is None:
@@ -498,7 +559,8 @@ class CbfQp:
         elif not self._solver.update(self._A_flat.take(self._nz_flat),
                                      self._lower if self._lower_changed else None,
                                      self._upper):
-            return self._rejected(block, h_s, "update rejected")
+            self._lower_changed = True  # resend both bound vectors next time
+            return None, "update rejected", 0
         self._lower_changed = False
         solution = self._solver.solve()
         iterations = solution.iterations
@@ -516,9 +578,40 @@ class CbfQp:
             solution = self._solver.solve(max_iter=RECOVERY_MAX_ITER)
             iterations += solution.iterations
             x = self._certified(solution, retry_previous)
-        if x is None:
-            self.failures += 1
-        return self._result(x, solution.status, iterations, block, h_s)
+        return x, solution.status, iterations
+
+    def _relax(self) -> bool:
+        """Raise the sampled-data bounds of the barrier rows to 0 (u = 0
+        feasible again); False when none was negative."""
+        rows = self._barrier_rows
+        relaxed = self._relaxed_upper
+        if relaxed == self._upper[rows].tolist():
+            return False
+        self._upper[rows] = relaxed
+        return True
+
+    def _certify(self, p: np.ndarray, result: QpResult) -> float:
+        """Scale ``result.u`` in place by the sampled-data certificate; returns alpha.
+
+        Skipped (alpha = 1) when every barrier exceeds the distance any point
+        can travel in the period, T max_k |u_k|, plus the projection's step:
+        then no barrier can reach 0 within it."""
+        zoh = self._zoh
+        u = result.u
+        speed = math.sqrt(float((u * u).sum(axis=1).max()))
+        e_p = zoh.projection_allowance(self.params.delta_min) if self.params.projection_allowance \
+            else 0.0
+        nearest = min(min(result.h_obstacle.tolist(), default=math.inf),
+                      min(self._vehicle_h, default=math.inf))
+        if nearest >= zoh.period * speed + e_p:
+            return 1.0
+        alpha = safe_input_scale(p, u, zoh.period, self._centers, self._radii,
+                                 self.params.vehicle_radius if self._vehicle_rows else 0.0,
+                                 projection=self.params.projection_allowance)
+        if alpha < 1.0:
+            self.scaled_steps += 1
+            u *= alpha
+        return alpha
 
     def _rejected(self, block: np.ndarray, h_s: float, reason: str) -> QpResult:
         """The counted fallback for a state OSQP was not given (or refused)."""

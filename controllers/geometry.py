@@ -5,6 +5,7 @@ All functions take positions as a (4, 2) array of UAVs 1..4 in ring order [m].
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -60,26 +61,26 @@ def lambda_points(p: np.ndarray, centers: np.ndarray) -> LambdaPoints:
         p: UAV positions, shape (4, 2) [m].
         centers: Obstacle centres, shape (M, 2) [m].
     """
-    a = p[EDGES[:, 0]]
-    ab = p[EDGES[:, 1]] - a
-    return _closest_boundary_points(a, ab, (ab * ab).sum(axis=1), centers)
+    batch = lambda_points_batch(p[None], np.asarray(centers, dtype=float).reshape(-1, 2))
+    return LambdaPoints(batch.weights[0], batch.points[0], batch.distances[0])
 
 
-def _closest_boundary_points(a: np.ndarray, ab: np.ndarray, ab2: np.ndarray,
-                             centers: np.ndarray) -> LambdaPoints:
-    """Core of :func:`lambda_points` for edges a + t ab with |ab|^2 = ab2, (4,)."""
-    ac = centers[:, None, :] - a[None, :, :]  # (M, 4, 2)
-    t = np.clip((ac * ab).sum(axis=2) / ab2, 0.0, 1.0)  # (M, 4)
-    offset = t[..., None] * ab - ac  # closest point minus centre, (M, 4, 2)
-    dist2 = (offset * offset).sum(axis=2)
-    best = dist2.argmin(axis=1)
-    rows = np.arange(centers.shape[0])
-    t_best = t[rows, best]
-    weights = np.zeros((centers.shape[0], 4))
-    weights[rows, EDGES[best, 0]] = 1.0 - t_best
-    weights[rows, EDGES[best, 1]] += t_best
-    points = centers + offset[rows, best]
-    return LambdaPoints(weights, points, np.sqrt(dist2[rows, best]))
+def _closest_on_edges(p: np.ndarray, centers: np.ndarray):
+    """Clamped projection of every centre on every edge of every sample.
+
+    Args:
+        p: (T, 4, 2) [m]. centers: (M, 2) [m].
+    Returns:
+        t (T, M, 4) edge parameters in [0, 1], offset (T, M, 4, 2) closest
+        point minus centre [m], ab (T, 4, 2) edge vectors, ac (T, M, 4, 2)
+        centre minus edge start [m].
+    """
+    a = p[:, EDGES[:, 0], :]  # (T, 4, 2)
+    ab = p[:, EDGES[:, 1], :] - a
+    ac = centers[None, :, None, :] - a[:, None, :, :]  # (T, M, 4, 2)
+    t = np.clip((ac * ab[:, None]).sum(-1) / (ab * ab).sum(-1)[:, None, :], 0.0, 1.0)
+    offset = t[..., None] * ab[:, None] - ac
+    return t, offset, ab, ac
 
 
 def lambda_points_batch(p: np.ndarray, centers: np.ndarray) -> LambdaPoints:
@@ -90,11 +91,7 @@ def lambda_points_batch(p: np.ndarray, centers: np.ndarray) -> LambdaPoints:
     Returns:
         weights (T, M, 4), points (T, M, 2), distances (T, M).
     """
-    a = p[:, EDGES[:, 0], :]  # (T, 4, 2)
-    ab = p[:, EDGES[:, 1], :] - a
-    ac = centers[None, :, None, :] - a[:, None, :, :]  # (T, M, 4, 2)
-    t = np.clip((ac * ab[:, None]).sum(-1) / (ab * ab).sum(-1)[:, None, :], 0.0, 1.0)
-    offset = t[..., None] * ab[:, None] - ac  # closest point minus centre
+    t, offset, _, _ = _closest_on_edges(p, centers)
     dist2 = (offset * offset).sum(-1)  # (T, M, 4)
     best = dist2.argmin(axis=2)  # (T, M)
     tt, mm = np.meshgrid(np.arange(p.shape[0]), np.arange(centers.shape[0]), indexing="ij")
@@ -106,13 +103,92 @@ def lambda_points_batch(p: np.ndarray, centers: np.ndarray) -> LambdaPoints:
     return LambdaPoints(weights, points, np.sqrt(dist2[tt, mm, best]))
 
 
-def signed_distance_to_polygon(p: np.ndarray, centers: np.ndarray) -> np.ndarray | float:
-    """Distance from each centre to the filled polygon, negative inside [m].
+def signed_distances(p: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Signed distance from each centre to the filled polygon at every sample.
 
-    Outside, this is the distance to the boundary; inside, minus it. The
-    obstacle clearance metric is this value minus the obstacle radius.
+    Outside, the distance to the boundary; inside, minus it. The obstacle
+    clearance is this value minus the obstacle radius.
+
+    Args:
+        p: (T, 4, 2) [m]. centers: (M, 2) [m].
+    Returns:
+        (T, M) [m]; negative when the centre lies inside the polygon.
     """
+    _, offset, ab, ac = _closest_on_edges(p, centers)
+    boundary = np.sqrt((offset * offset).sum(-1)).min(axis=2)  # (T, M)
+    cross = ab[:, None, :, 0] * ac[..., 1] - ab[:, None, :, 1] * ac[..., 0]  # (T, M, 4)
+    inside = np.all(cross > 0, axis=2) | np.all(cross < 0, axis=2)
+    return np.where(inside, -boundary, boundary)
+
+
+def signed_distance_to_polygon(p: np.ndarray, centers: np.ndarray) -> np.ndarray | float:
+    """:func:`signed_distances` at one state p (4, 2): (M,) for centres
+    (M, 2), a float for one centre (2,) [m]."""
     centers_2d = np.atleast_2d(np.asarray(centers, dtype=float))
-    boundary = lambda_points(p, centers_2d).distances
-    signed = np.where(point_in_convex_polygon(p, centers_2d), -boundary, boundary)
+    signed = signed_distances(p[None], centers_2d)[0]
     return float(signed[0]) if np.ndim(centers) == 1 else signed
+
+
+def closest_boundary_point(edges: list[tuple[float, float, float, float, float]],
+                           ox: float, oy: float) -> tuple[float, int, float, float, float]:
+    """The lambda*-point of one obstacle centre, in Python floats.
+
+    The same clamped projection as :func:`lambda_points` (ties to the first
+    edge), written one scalar at a time for the QP's per-step assembly: for
+    four points a float operation costs ~50 ns and a numpy call ~1-2 us.
+
+    Args:
+        edges: per ring edge (x_i, y_i, dx, dy, |p_ij|^2) with (dx, dy) =
+            p_i - p_j, in :data:`EDGES` order [m, m^2].
+        ox, oy: the obstacle centre [m].
+    Returns:
+        (squared distance [m^2], edge index, t, x, y): the point is
+        p_i + t (p_j - p_i), t in [0, 1]; a NaN input gives an infinite
+        distance and the first vertex.
+    """
+    best, best_r, best_t, best_x, best_y = math.inf, 0, 0.0, edges[0][0], edges[0][1]
+    for r, (xi, yi, ex, ey, n2) in enumerate(edges):
+        t = ((ox - xi) * ex + (oy - yi) * ey) / -n2
+        t = 0.0 if t < 0.0 else (min(t, 1.0))
+        px, py = xi - t * ex, yi - t * ey
+        dist2 = (px - ox) * (px - ox) + (py - oy) * (py - oy)
+        if dist2 < best:
+            best, best_r, best_t, best_x, best_y = dist2, r, t, px, py
+    return best, best_r, best_t, best_x, best_y
+
+
+def shape_barrier(d13, delta_min: float, delta_max: float):
+    """h_s of eq. (6): (|p_13| - delta_min)(delta_max - |p_13|) [m^2].
+
+    ``d13`` is |p_13| [m], a float or an array of any shape."""
+    return (d13 - delta_min) * (delta_max - d13)
+
+
+_JAC_ROWS = np.repeat(np.arange(4), 4)
+_JAC_COLS = np.array([[2 * i, 2 * i + 1, 2 * j, 2 * j + 1] for i, j in EDGES]).ravel()
+
+
+def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
+    """Nearest (to first order) positions with all four edge lengths d.
+
+    Gauss-Newton on c(p) = |p_i - p_j| - d with the minimum-norm step
+    dp = -J^T (J J^T)^-1 c; it converges quadratically, so from a drift of
+    1e-5 m one iteration leaves ~1e-10 m. Holding u for a period dt stretches
+    an edge by |(u_i - u_j) perpendicular|^2 dt^2 / (2 d) even when eq. (4)
+    holds exactly; the runners use this to put the ring back on the
+    edge-length manifold.
+
+    Args:
+        p: (4, 2) [m]. d: edge length [m]. iterations: Gauss-Newton steps.
+    Returns:
+        Projected positions, (4, 2) [m].
+    """
+    q = p.copy()
+    jac = np.zeros((4, 8))
+    for _ in range(iterations):
+        e = q[EDGES[:, 0]] - q[EDGES[:, 1]]
+        length = np.sqrt((e * e).sum(axis=1))
+        e_hat = e / length[:, None]
+        jac[_JAC_ROWS, _JAC_COLS] = np.concatenate((e_hat, -e_hat), axis=1).ravel()
+        q -= (jac.T @ np.linalg.solve(jac @ jac.T, length - d)).reshape(4, 2)
+    return q

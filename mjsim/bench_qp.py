@@ -35,7 +35,7 @@ CVXPY_EPS = 1e-7
 target and comparable far from it, where |A x| ~ 1e2. The cvxpy step time
 is dominated by cvxpy's own work: the absolute 5e-7 setting gives a median
 within 2 % of this one (1638 vs 1611 us on 500 paper states)."""
-from controllers.geometry import EDGES, lambda_points
+from controllers.geometry import EDGES, lambda_points, shape_barrier
 from mjsim.guidance import qp_params
 from mjsim.scenario import Scenario
 
@@ -142,7 +142,7 @@ class CvxpyQp:
 
         p13 = p[0] - p[2]
         d13 = float(np.linalg.norm(p13))
-        h_s = (d13 - prm.delta_min) * (prm.delta_max - d13)
+        h_s = shape_barrier(d13, prm.delta_min, prm.delta_max)
         self.g13.value = -(prm.delta_min + prm.delta_max - 2.0 * d13) * p13 / d13
         self.shape_ub.value = prm.eta * h_s**3
 

@@ -6,14 +6,21 @@ from controllers.cbf_qp import QpParams
 from mjsim.scenario import Scenario
 
 
-def qp_params(scenario: Scenario, with_safety: bool) -> QpParams:
+def qp_params(scenario: Scenario, with_safety: bool, *, sampled_data: bool = False,
+              projection_allowance: bool = True) -> QpParams:
     """Parameters of eq. (19) for ``scenario``.
 
     Args:
         with_safety: Apply the ``[safety]`` table (obstacle radii inflated by
             ``obstacle_margin``, per-vehicle barriers of radius
             ``vehicle_radius``, the linear class-K term
-            ``barrier_linear_gain``). False gives eq. (19) exactly as printed.
+            ``barrier_linear_gain``).
+        sampled_data: Add the sampled-data bounds and the input certificate
+            for the zero-order hold at the control rate
+            (:mod:`controllers.sampled_data`). With both False: eq. (19)
+            exactly as printed.
+        projection_allowance: The runner projects the ring back onto its
+            edge lengths after each period (the kinematic runner does).
     """
     g = scenario.guidance
     margin = scenario.safety.obstacle_margin if with_safety else 0.0
@@ -35,4 +42,16 @@ def qp_params(scenario: Scenario, with_safety: bool) -> QpParams:
         edge_stabilization=g.edge_stabilization,
         vehicle_radius=scenario.safety.vehicle_radius if with_safety else 0.0,
         barrier_linear_gain=scenario.safety.barrier_linear_gain if with_safety else 0.0,
+        sampled_data_period=1.0 / g.control_rate if sampled_data else 0.0,
+        projection_allowance=projection_allowance,
     )
+
+
+GUIDANCE_NAMES = ("sampled-data", "paper-exact")
+
+
+def guidance_name(paper_exact: bool) -> str:
+    """How a run is labelled in logs and metrics: ``paper-exact`` (eq. (19)
+    as printed) or ``sampled-data`` (the default: eq. (19) plus the
+    sampled-data bounds and certificate, and in physics the [safety] margins)."""
+    return GUIDANCE_NAMES[1] if paper_exact else GUIDANCE_NAMES[0]

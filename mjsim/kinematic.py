@@ -1,7 +1,10 @@
 """Kinematic runner: the paper's single-integrator model (1), p_dot_k = u_k.
 
 The QP is solved at the control rate and its output held in between (zero-
-order hold), which integrates exactly as p <- p + u dt. Holding a velocity
+order hold), which integrates exactly as p <- p + u dt. By default the QP
+carries the sampled-data bounds and certificate of
+controllers/sampled_data.py, so every obstacle barrier holds at and between
+samples; ``paper_exact`` runs eq. (19) as printed. Holding a velocity
 for dt stretches each edge by |(u_i - u_j) perpendicular|^2 dt^2 / (2 d) even
 when eq. (4) holds exactly, so after every step the positions are projected
 back onto the edge-length manifold (two Gauss-Newton steps, minimum-norm).
@@ -15,39 +18,12 @@ import time
 import numpy as np
 
 from controllers.cbf_qp import CbfQp
-from controllers.geometry import EDGES
-from mjsim.guidance import qp_params
+from controllers.geometry import project_edges
+from mjsim.guidance import guidance_name, qp_params
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
 MAX_LOGGED_EVENTS = 5
-
-
-def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
-    """Nearest (to first order) positions with all four edge lengths d.
-
-    Gauss-Newton on c(p) = |p_i - p_j| - d with the minimum-norm step
-    dp = -J^T (J J^T)^-1 c; it converges quadratically, so from a drift of
-    1e-5 m one iteration leaves ~1e-10 m.
-
-    Args:
-        p: (4, 2) [m]. d: edge length [m]. iterations: Gauss-Newton steps.
-    Returns:
-        Projected positions, (4, 2) [m].
-    """
-    q = p.copy()
-    jac = np.zeros((4, 8))
-    for _ in range(iterations):
-        e = q[EDGES[:, 0]] - q[EDGES[:, 1]]
-        length = np.sqrt((e * e).sum(axis=1))
-        e_hat = e / length[:, None]
-        jac[_JAC_ROWS, _JAC_COLS] = np.concatenate((e_hat, -e_hat), axis=1).ravel()
-        q -= (jac.T @ np.linalg.solve(jac @ jac.T, length - d)).reshape(4, 2)
-    return q
-
-
-_JAC_ROWS = np.repeat(np.arange(4), 4)
-_JAC_COLS = np.array([[2 * i, 2 * i + 1, 2 * j, 2 * j + 1] for i, j in EDGES]).ravel()
 
 
 def run_kinematic(scenario: Scenario, duration: float | None = None,
@@ -69,7 +45,7 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
     duration = scenario.sim.duration if duration is None else duration
     dt = 1.0 / scenario.guidance.control_rate
     steps = int(round(duration / dt))
-    params = qp_params(scenario, with_safety)
+    params = qp_params(scenario, with_safety, sampled_data=not paper_exact)
     qp = CbfQp(params) if qp is None else qp
     margin = scenario.safety.obstacle_margin if with_safety else 0.0
     d = scenario.edge_length
@@ -84,6 +60,8 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
     slack = np.empty((steps + 1, 2))
     fallback = np.zeros(steps + 1, dtype=bool)
     correction = np.zeros(steps + 1)
+    zoh_scale = np.ones(steps + 1)
+    relaxed = np.zeros(steps + 1, dtype=bool)
     events: list[str] = []
 
     p = scenario.formation.array
@@ -93,6 +71,7 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
         p_log[k], u_log[k] = p, result.u
         h_obs[k] = result.h_obstacle + margin
         h_shape[k], lam[k], slack[k] = result.h_shape, result.lambda_points, result.slack
+        zoh_scale[k], relaxed[k] = result.zoh_scale, result.relaxed
         if result.fallback:
             fallback[k] = True
             if len(events) < MAX_LOGGED_EVENTS:
@@ -107,5 +86,7 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
     return RunLog(
         mode="kinematic", t=t, p=p_log, u=u_log, h_obstacle=h_obs, h_shape=h_shape,
         lambda_point=lam, slack=slack, qp_fallback=fallback,
-        extra={"edge_projection_m": correction}, events=events, wall_time_s=wall,
+        extra={"edge_projection_m": correction, "zoh_scale": zoh_scale, "qp_relaxed": relaxed,
+               "guidance": np.array(guidance_name(paper_exact=paper_exact))},
+        events=events, wall_time_s=wall,
     )

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from controllers.geometry import EDGES
+from controllers.geometry import EDGES, signed_distances
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
@@ -18,30 +18,39 @@ CONVERGENCE_TOL_M = 0.1
 """Final centroid and standoff errors below this count as converged [m]."""
 
 
-def signed_distances(p: np.ndarray, centers: np.ndarray) -> np.ndarray:
-    """Signed distance from each centre to the filled polygon at every sample.
-
-    Args:
-        p: (T, 4, 2) [m]. centers: (M, 2) [m].
-    Returns:
-        (T, M) [m]; negative when the centre lies inside the polygon.
-    """
-    a = p[:, EDGES[:, 0], :]  # (T, 4, 2)
-    ab = p[:, EDGES[:, 1], :] - a
-    ac = centers[None, :, None, :] - a[:, None, :, :]  # (T, M, 4, 2)
-    t = np.clip((ac * ab[:, None]).sum(-1) / (ab * ab).sum(-1)[:, None, :], 0.0, 1.0)
-    offset = t[..., None] * ab[:, None] - ac
-    boundary = np.sqrt((offset * offset).sum(-1)).min(axis=2)  # (T, M)
-    cross = ab[:, None, :, 0] * ac[..., 1] - ab[:, None, :, 1] * ac[..., 0]  # (T, M, 4)
-    inside = np.all(cross > 0, axis=2) | np.all(cross < 0, axis=2)
-    return np.where(inside, -boundary, boundary)
-
-
 def obstacle_clearances(p: np.ndarray, scenario: Scenario) -> np.ndarray:
     """Polygon-obstacle clearance (signed distance minus radius), (T, M) [m]."""
     if not scenario.obstacles:
         return np.zeros((p.shape[0], 0))
     return signed_distances(p, scenario.obstacle_centers) - scenario.obstacle_radii[None, :]
+
+
+def intersample_clearances(log: RunLog, scenario: Scenario) -> np.ndarray:
+    """Smallest payload clearance per obstacle between samples, (M,) [m].
+
+    Kinematic runs: exact on the zero-order-hold segments p_k + t u_k,
+    t in [0, T] (:func:`controllers.sampled_data.swept_clearance`); only the
+    periods that could reach below the smallest sampled clearance are
+    computed (no point moves farther than T max_k |u_k| in a period). Physics
+    runs: the minimum over every physics step (``extra["step_clearance"]``,
+    the polygon of the hardpoints at each MuJoCo step).
+    """
+    if not scenario.obstacles:
+        return np.zeros(0)
+    if "step_clearance" in log.extra:
+        return log.extra["step_clearance"].min(axis=0)
+    from controllers.sampled_data import swept_clearance
+
+    period = 1.0 / scenario.guidance.control_rate
+    sample = obstacle_clearances(log.p, scenario)  # (T, M)
+    best = sample.min(axis=0)
+    reach = period * np.sqrt((log.u[:-1] ** 2).sum(axis=2)).max(axis=1)  # (T - 1,)
+    steps = np.flatnonzero(((sample[:-1] - reach[:, None]) < best[None]).any(axis=1))
+    if steps.size:
+        swept = swept_clearance(log.p[steps], log.u[steps], period, scenario.obstacle_centers,
+                                scenario.obstacle_radii)
+        best = np.minimum(best, swept.min(axis=0))
+    return best
 
 
 def detect_deadlock(t: np.ndarray, p: np.ndarray, short: np.ndarray,
@@ -116,6 +125,7 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
         "diag24_min_m": float(diag24.min()),
         "diag24_max_m": float(diag24.max()),
         "obstacle_clearance_min_m": [float(v) for v in clearance.min(axis=0)],
+        "intersample_clearance_min_m": [float(v) for v in intersample_clearances(log, scenario)],
         "control_inf_norm_max_mps": float(np.abs(log.u).max()),
         "final_centroid_m": [float(v) for v in final.mean(axis=0)],
         "final_target_distance_m": [float(v) for v in np.linalg.norm(final - target, axis=1)],

@@ -27,12 +27,17 @@ import numpy as np
 from controllers.cbf_qp import CbfQp
 from controllers.flight import FlightController, FlightGains
 from controllers.flight_compiled import make_flight_kernel, resolve_flight_kernel
-from controllers.geometry import lambda_points_batch
+from controllers.geometry import (
+    lambda_points_batch,
+    project_edges,
+    shape_barrier,
+    signed_distances,
+)
 from controllers.vehicle import QuadrotorParams
 from controllers.velocity_integral import VelocityIntegral
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
 from mjsim.guidance import qp_params
-from mjsim.kinematic import MAX_LOGGED_EVENTS, project_edges
+from mjsim.kinematic import MAX_LOGGED_EVENTS
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
@@ -155,7 +160,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     plant = Plant(scenario, payload_mass)
     model, data, ids = plant.model, plant.data, plant.ids
 
-    qp = CbfQp(qp_params(scenario, options.with_safety)) if qp is None else qp
+    qp = CbfQp(qp_params(scenario, options.with_safety, sampled_data=options.with_safety,
+                         projection_allowance=False)) if qp is None else qp
     controller = FlightController(plant.params, flight_gains(scenario, compensation),
                                   payload_share=plant.payload_mass / 4)
 
@@ -186,6 +192,12 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     slack = np.zeros((samples, 2))
     fallback = np.zeros(samples, dtype=bool)
     hard_log = np.zeros((samples, 4, 3))
+    # The hardpoints' xy at every physics step, for the clearance between
+    # samples: after each mj_step, site_xpos holds the state that step
+    # started from, so a period's substeps see its states 0 .. substeps - 1.
+    step_xy = np.zeros((max(samples - 1, 0), substeps, 4, 2))
+    site_xpos = data.site_xpos
+    hardpoint_sites = np.asarray(ids.hardpoint_sites)
     vel_log = np.zeros((samples, 4, 3))
     qpos_log = np.zeros((samples if options.record_state else 0, model.nq))
     ctrl_log = np.zeros(((samples - 1) * substeps if options.record_ctrl else 0, model.nu))
@@ -263,12 +275,14 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         if flight_step is None:
             flight_step = kernel.bind(qpos, qvel, qpos_rows, qvel_rows, rotor_ctrl)
         finish_step = mj_step2
-        for _ in range(substeps):
+        period_xy = step_xy[k]
+        for j in range(substeps):
             saturated += flight_step()  # writes the rotor thrusts into data.ctrl
             if record_ctrl:
                 ctrl_log[step] = data.ctrl
                 step += 1
             finish_step(model, data)  # the first substep finishes the period's mj_step1
+            period_xy[j] = site_xpos[hardpoint_sites, :2]
             finish_step = mj_step
             if data.ncon:  # contacts of the state the step started from, as with mj_step
                 contact_events += _new_contacts(data, obstacle_geoms, moving_geoms, touching)
@@ -295,11 +309,13 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     h_obs[:n] = measured_lam.distances - radii
     lam[:n] = measured_lam.points
     d13 = np.linalg.norm(p_log[:n, 0] - p_log[:n, 2], axis=1)
-    h_shape[:n] = (d13 - g.delta_min) * (g.delta_max - d13)
+    h_shape[:n] = shape_barrier(d13, g.delta_min, g.delta_max)
 
     steps_done = max(1, (n - 1) * substeps)
+    step_clearance = _step_clearance(step_xy[: n - 1], hard_log[n - 1, :, :2], scenario)
     extra = {
         "hardpoints": hard_log[:n],
+        "step_clearance": step_clearance,
         "velocity": vel_log[:n],
         "v_cmd": cmd_log[:n],
         "reference": ref_log[:n],
@@ -323,6 +339,20 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         h_shape=h_shape[:n], lambda_point=lam[:n], slack=slack[:n], qp_fallback=fallback[:n],
         extra=extra, events=events, wall_time_s=wall,
     )
+
+
+def _step_clearance(step_xy: np.ndarray, final_xy: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """Payload clearance (signed polygon distance minus radius) per obstacle,
+    minimum over each period's physics steps, (periods + 1, M) [m]; the last
+    row is the final state."""
+    centers, radii = scenario.obstacle_centers, scenario.obstacle_radii
+    if not scenario.obstacles:
+        return np.zeros((step_xy.shape[0] + 1, 0))
+    periods, substeps = step_xy.shape[:2]
+    every = signed_distances(step_xy.reshape(-1, 4, 2), centers) - radii  # (periods substeps, M)
+    per_period = every.reshape(periods, substeps, -1).min(axis=1)
+    final = signed_distances(final_xy[None], centers) - radii
+    return np.concatenate([per_period, final], axis=0)
 
 
 def _new_contacts(data: mujoco.MjData, obstacles: set[int], moving: set[int],

@@ -1,0 +1,335 @@
+"""Sampled-data safety of the obstacle barriers under the zero-order hold.
+
+The QP runs every T seconds and its output u is held in between, so each
+UAV moves on the straight segment p_k(t) = p_k + t u_k, t in [0, T]. The
+barrier rows of eq. (18) are a continuous-time condition on dh/dt at the
+sample; they say nothing about h between samples. When the QP chatters,
+the lambda*-edge turns about the lambda*-point every step and the chord it
+cuts into the obstacle, about R_o (omega T)^2 / 2, accumulates (the
+"leak"; README). This module closes that gap with a bound, not a tuned
+margin.
+
+The bound (lambda*-rows). Let P(t) be the payload polygon (convex: an
+equilateral quadrilateral is a rhombus, and the shape barrier keeps it away
+from degenerate), o an obstacle centre of radius R_o, lambda* the closest
+boundary point at t = 0 with distance r = |p_lambda* - o|, n = unit(p_lambda* - o),
+s = <n, u_lambda*> the row's derivative. Take the supporting line of P(t)
+that carries the lambda*-point (the edge through it; at a vertex, the
+direction of the vertex's normal cone nearest n). Its unit normal m(t) has
+turned from n by at most psi(t) <= t Omega, where Omega bounds the rotation
+rate of a ring edge. P(t) lies behind that line, so
+
+    dist(o, P(t)) >= <m(t), p_lambda*(t) - o>
+                  =  cos(psi) (r + t s) + sin(psi) <tau, t u_lambda*>
+                  >= r + t s - t^2 [Omega^2 (r + T V) / 2 + Omega V],
+
+with tau the unit tangent, |u_lambda*| <= V, 1 - cos psi <= psi^2 / 2 and
+|sin psi| <= psi. The right side is concave in t, so it is >= R_o on all of
+[0, T] as soon as it is at t = 0 (h >= 0) and at t = T. With the box
+|u_k|_inf <= u_max: V = sqrt(2) u_max, an edge's end points differ in
+velocity by at most D = 2 sqrt(2) u_max, and Omega = D / (d - T D). Hence
+the sampled-data row
+
+    -<n, u_lambda*> <= (h - c(r)) / T,   c(r) = T^2 [Omega^2 (r + T V) / 2 + Omega V] + e_p,
+
+keeps h >= 0 at the next sample and on the whole segment, for every input
+that satisfies the row. e_p is the projection allowance: the kinematic
+runner puts the ring back on the edge-length manifold after each step
+(:func:`controllers.geometry.project_edges`), which moves a vertex by at
+most e_p (:func:`projection_allowance`); moving every vertex by at most e_p
+moves the convex polygon by at most e_p, so h at the projected sample stays
+>= 0. At the paper's values (T = 0.01 s, d = 2 m, u_max = 1 m/s, r ~ 1 m)
+c ~ 6e-4 m.
+
+The vehicle rows (a disc around each hardpoint) need no second-order term:
+|p_k + t u_k - o| is convex in t, so |p_k + t u_k - o| >= |p_k - o| + t <n_k, u_k>
+exactly, and the row -<n_k, u_k> <= (h_k - e_p) / T is exact between samples.
+
+Feasibility. With h < c the row asks for a positive outward speed, so
+Theorem 4's u = 0 is then not feasible; when the QP has no solution it is
+solved again with the bounds of those rows raised to 0, which u = 0 meets
+(:meth:`controllers.cbf_qp.CbfQp.solve`). The input is then certified by
+:func:`safe_input_scale` with the actual input: its lower bound, evaluated
+with the actual V and Omega, scales u by the largest alpha in [0, 1] that
+keeps every barrier >= min(h(0), 0) on the segment (alpha = 0, no motion,
+always does). So h >= 0 at and between samples holds for every state that
+starts with h >= 0, whatever the QP returned.
+
+:func:`swept_clearance` computes the exact minimum of the clearance over a
+segment (the metric ``intersample_clearance_min_m``, and the tests' check).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers.geometry import EDGES, signed_distances
+
+PROJECTION_SAFETY_FACTOR = 1.5
+"""Factor on the first-order bound of the projection's step, for the
+higher-order terms of the two Gauss-Newton iterations."""
+
+
+@dataclass(frozen=True)
+class ZohBounds:
+    """Worst-case motion of the ring over one held period.
+
+    Attributes:
+        period: T, the control period [s].
+        vertex_speed: V, the largest speed of a UAV, sqrt(2) u_max [m/s].
+        edge_rate: Omega, the largest rotation rate of a ring edge,
+            D / (d - T D) with D = 2 sqrt(2) u_max [rad/s].
+        edge_length: d [m].
+    """
+
+    period: float
+    vertex_speed: float
+    edge_rate: float
+    edge_length: float
+
+    @classmethod
+    def for_box(cls, u_max: float, edge_length: float, period: float) -> ZohBounds:
+        """The bounds for inputs in the box |u_k|_inf <= u_max, eq. (2)."""
+        relative = 2.0 * math.sqrt(2.0) * u_max
+        if period * relative >= edge_length:
+            raise ValueError(f"period {period} s too long for edge {edge_length} m at "
+                             f"u_max {u_max} m/s: an edge could turn over in one period")
+        return cls(period, math.sqrt(2.0) * u_max, relative / (edge_length - period * relative),
+                   edge_length)
+
+    def rotation_margin(self, distance: float) -> float:
+        """T^2 [Omega^2 (r + T V) / 2 + Omega V]: the largest amount by which
+        the clearance can fall below its first-order prediction over the
+        period, at lambda*-distance r = ``distance`` [m]."""
+        T, V, W = self.period, self.vertex_speed, self.edge_rate
+        return T * T * (W * W * (distance + T * V) * 0.5 + W * V)
+
+    def projection_allowance(self, diag13: float) -> float:
+        """e_p: the largest step of the edge projection at a ring of diagonal
+        |p_13| = ``diag13`` [m]. See :func:`projection_allowance`."""
+        return projection_allowance(2.0 * self.vertex_speed, self.edge_length, self.period,
+                                    diag13)
+
+
+def projection_allowance(relative_speed: float, edge_length: float, period: float,
+                         diag13: float) -> float:
+    """Largest distance the edge projection moves a UAV after one held period [m].
+
+    Holding velocities whose ends differ by at most D = ``relative_speed``
+    stretches an edge by at most D^2 T^2 / (2 d) (the rows hold its length's
+    first derivative at the ring's exact value). The minimum-norm
+    Gauss-Newton step dp = -J^T (J J^T)^-1 c is at most |c| / sigma_min(J)
+    long, with |c| <= 2 max stretch for the four edges, and for a rhombus of
+    interior angle alpha, J J^T = 2 I + cos(alpha) x (the 4-cycle) has the
+    smallest eigenvalue 2 - 2 |cos alpha|, where |p_13|^2 = 2 d^2 (1 - cos alpha).
+    :data:`PROJECTION_SAFETY_FACTOR` covers the higher-order terms.
+    """
+    stretch = relative_speed * relative_speed * period * period / (2.0 * edge_length)
+    cos_alpha = 1.0 - diag13 * diag13 / (2.0 * edge_length * edge_length)
+    sigma_min = math.sqrt(max(2.0 - 2.0 * abs(cos_alpha), 1e-6))
+    return PROJECTION_SAFETY_FACTOR * 2.0 * stretch / sigma_min
+
+
+def safe_input_scale(p: np.ndarray, u: np.ndarray, period: float, centers: np.ndarray,
+                     radii: np.ndarray, vehicle_radius: float = 0.0,
+                     projection: bool = True) -> float:
+    """Largest alpha in [0, 1] whose held input alpha u provably keeps every barrier.
+
+    For each obstacle the lambda*-bound of the module docstring is evaluated
+    with the actual input: V = max_k |u_k|, Omega from the actual relative
+    velocities of the edge ends, s = <n, u_lambda*>. Under alpha u they scale
+    as alpha (Omega, V, s), the rotation term as alpha^2, and the projection
+    allowance as alpha (an edge's length rate, 0 when the edge rows hold)
+    plus alpha^2 (its stretch), so the bound at the end of the period is
+    f(alpha) = h + alpha b - alpha^2 a, and the
+    largest alpha with f >= min(h, 0) is a root of a quadratic. The floor
+    min(h, 0) lets a state that is already inside a margin (a physics run)
+    move outward but never deeper. The vehicle discs use their exact
+    first-order bound |p_k + t u_k - o| >= |p_k - o| + t <n_k, u_k>.
+
+    Args:
+        p: positions (4, 2) [m]; u: held input (4, 2) [m/s]; period: T [s].
+        centers: (M, 2) [m]; radii: (M,) [m], as the QP uses them.
+        vehicle_radius: r_v of the vehicle discs [m]; 0: none.
+        projection: Include the projection allowance (kinematic runner).
+    Returns:
+        alpha in [0, 1]; 1 when u is certified as it is.
+    """
+    if centers.shape[0] == 0:
+        return 1.0
+    T = period
+    speeds = np.sqrt((u * u).sum(axis=1))
+    V = float(speeds.max())
+    if V == 0.0:
+        return 1.0
+    e = p[EDGES[:, 1]] - p[EDGES[:, 0]]
+    length = np.sqrt((e * e).sum(axis=1))
+    du = u[EDGES[:, 1]] - u[EDGES[:, 0]]
+    rel = np.sqrt((du * du).sum(axis=1))
+    omega = float(np.max(rel / np.maximum(length - T * rel, 1e-9)))
+    d = float(length.mean())
+    diag13 = float(np.linalg.norm(p[0] - p[2]))
+    # Projection allowance under alpha u: K (alpha T |sigma| + alpha^2 T^2 |du|^2 / (2 d)),
+    # with sigma the edges' length rates (0 when the edge rows hold) and K the
+    # gain of the minimum-norm step (see projection_allowance).
+    if projection:
+        sigma = float(np.max(np.abs((e * du).sum(axis=1)) / length))
+        gain = projection_allowance(1.0, d, 1.0, diag13) / (1.0 / (2.0 * d))
+        e_lin, e_quad = gain * T * sigma, gain * T * T * float(rel.max()) ** 2 / (2.0 * d)
+    else:
+        e_lin = e_quad = 0.0
+    alpha = 1.0
+    # lambda*-rows
+    a_pt = p[EDGES[:, 0]]
+    ac = centers[:, None, :] - a_pt[None]  # (M, 4, 2)
+    t = np.clip((ac * e[None]).sum(-1) / (length * length)[None], 0.0, 1.0)  # (M, 4)
+    offset = t[..., None] * e[None] - ac  # closest point minus centre
+    dist2 = (offset * offset).sum(-1)
+    best = dist2.argmin(axis=1)
+    rows = np.arange(centers.shape[0])
+    t_best = t[rows, best]
+    r = np.sqrt(dist2[rows, best])
+    n = offset[rows, best] / np.maximum(r, 1e-12)[:, None]
+    u_lam = ((1.0 - t_best)[:, None] * u[EDGES[best, 0]] + t_best[:, None] * u[EDGES[best, 1]])
+    s = (n * u_lam).sum(axis=1)
+    h = r - radii
+    a = T * T * (omega * omega * (r + T * V) * 0.5 + omega * V) + e_quad
+    for hm, sm, am in zip(h.tolist(), s.tolist(), a.tolist()):
+        alpha = min(alpha, _largest_scale(hm, T * sm - e_lin, am))
+    if vehicle_radius > 0.0:
+        off = p[:, None, :] - centers[None]  # (4, M, 2)
+        dist = np.sqrt((off * off).sum(-1))
+        s_v = (off * u[:, None, :]).sum(-1) / np.maximum(dist, 1e-12)
+        h_v = dist - (radii[None] + vehicle_radius)
+        for hm, sm in zip(h_v.ravel().tolist(), s_v.ravel().tolist()):
+            alpha = min(alpha, _largest_scale(hm, T * sm - e_lin, e_quad))
+    return alpha
+
+
+def _largest_scale(h: float, b: float, a: float) -> float:
+    """Largest alpha in [0, 1] with h + b alpha - a alpha^2 >= min(h, 0), a >= 0."""
+    floor = min(h, 0.0)
+    slack = h - floor  # >= 0
+    # h + b x - a x^2 - floor >= 0  <=>  a x^2 - b x - slack <= 0
+    if a <= 0.0:
+        if b >= 0.0:
+            return 1.0
+        return 1.0 if slack + b >= 0.0 else slack / -b
+    root = (b + math.sqrt(b * b + 4.0 * a * slack)) / (2.0 * a)
+    return max(0.0, min(1.0, root))
+
+
+# ---------------------------------------------------------------- exact sweep
+
+
+def swept_clearance(p: np.ndarray, u: np.ndarray, period: float, centers: np.ndarray,
+                    radii: np.ndarray) -> np.ndarray:
+    """Exact minimum over each held period of the polygon-obstacle clearance.
+
+    Each UAV moves on p_k + t u_k, t in [0, T]. For an edge with ends
+    a(t), b(t) the distance from the centre o is attained either at an end
+    (min over t of |a(t) - o|: a clamped quadratic) or in the interior,
+    where it is the line distance |N(t)| / |e(t)| with N(t) = e(t) x (a(t) - o)
+    quadratic and |e(t)|^2 quadratic in t; its critical points are the roots
+    of N and of 2 N' E - N E' (a cubic). The minimum over t of the segment
+    distance is the smallest exact segment distance over these candidate
+    times and t = 0, T. With the centre outside the polygon throughout, the
+    distance to the polygon is the smallest over the edges, so the result
+    is exact. A centre inside the polygon at either end gives the signed
+    distance there (negative), and one that passes inside within the period
+    is crossed by the boundary, so the result is -R_o or less: a bound for
+    a run that is unsafe either way.
+
+    Args:
+        p: (S, 4, 2) positions at the start of each period [m].
+        u: (S, 4, 2) held inputs [m/s]. period: T [s].
+        centers: (M, 2) [m]. radii: (M,) [m].
+    Returns:
+        (S, M): min over t in [0, T] of dist(o_m, P(t)) - R_m [m].
+    """
+    S, M = p.shape[0], centers.shape[0]
+    if S == 0 or M == 0:
+        return np.zeros((S, M))
+    a0 = p[:, EDGES[:, 0]][:, None]  # (S, 1, 4, 2)
+    ua = u[:, EDGES[:, 0]][:, None]
+    e0 = (p[:, EDGES[:, 1]] - p[:, EDGES[:, 0]])[:, None]
+    de = (u[:, EDGES[:, 1]] - u[:, EDGES[:, 0]])[:, None]
+    w = a0 - centers[None, :, None, :]  # a(0) - o, (S, M, 4, 2)
+    ua, e0, de = (np.broadcast_to(x, w.shape) for x in (ua, e0, de))
+    T = float(period)
+
+    def cross(x, y):
+        return x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
+
+    def dot(x, y):
+        return (x * y).sum(-1)
+
+    # N(t) = (e0 + t de) x (w + t ua) = n0 + n1 t + n2 t^2
+    n0, n1, n2 = cross(e0, w), cross(e0, ua) + cross(de, w), cross(de, ua)
+    # E(t) = |e0 + t de|^2 = q0 + q1 t + q2 t^2
+    q0, q1, q2 = dot(e0, e0), 2.0 * dot(e0, de), dot(de, de)
+    # 2 N' E - N E' = c3 t^3 + c2 t^2 + c1 t + c0
+    c3 = 4 * n2 * q2 - 2 * n2 * q2
+    c2 = 2 * (n1 * q2 + 2 * n2 * q1) - (n1 * 2 * q2 + n2 * q1)
+    c1 = 2 * (n1 * q1 + 2 * n2 * q0) - (n0 * 2 * q2 + n1 * q1)
+    c0 = 2 * n1 * q0 - n0 * q1
+    cands = [np.zeros(w.shape[:-1]), np.full(w.shape[:-1], T)]
+    # ends: min over t of |w + t ua| (a) and |w + e0 + t (ua + de)| (b)
+    for x0, v in ((w, ua), (w + e0, ua + de)):
+        vv = dot(v, v)
+        cands.append(np.clip(-dot(x0, v) / np.where(vv > 0, vv, 1.0), 0.0, T))
+    cands += _real_roots(np.zeros_like(n2), n2, n1, n0, T)
+    cands += _real_roots(c3, c2, c1, c0, T)
+    best = np.full(w.shape[:-1], np.inf)
+    for tc in cands:
+        tc = tc[..., None]
+        a_t, e_t = w + tc * ua, e0 + tc * de
+        ee = dot(e_t, e_t)
+        sp = np.clip(-dot(a_t, e_t) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
+        q = a_t + sp[..., None] * e_t
+        best = np.minimum(best, np.sqrt(dot(q, q)))
+    swept = best.min(axis=2) - radii[None, :]
+    # A centre inside the polygon at either end: the signed distance there.
+    ends = np.minimum(signed_distances(p, centers), signed_distances(p + T * u, centers))
+    return np.where(ends < 0.0, np.minimum(swept, ends - radii[None, :]), swept)
+
+
+def _real_roots(c3, c2, c1, c0, T: float) -> list[np.ndarray]:
+    """Real roots in [0, T] of c3 t^3 + c2 t^2 + c1 t + c0, elementwise.
+
+    Three candidate arrays (a missing root is returned as 0, a harmless
+    extra candidate): the cubic by the eigenvalues of its companion matrix
+    where its leading coefficient is not negligible, else the quadratic or
+    linear formula.
+    """
+    shape = c0.shape
+    c3, c2, c1, c0 = (np.asarray(x, dtype=float).ravel() for x in (c3, c2, c1, c0))
+    out = np.zeros((3, c0.size))
+    scale = np.maximum.reduce([np.abs(c3), np.abs(c2) * T ** -1, np.abs(c1) * T ** -2,
+                               np.abs(c0) * T ** -3]) + 1e-300
+    cubic = np.abs(c3) > 1e-12 * scale
+    if cubic.any():
+        k = np.flatnonzero(cubic)
+        comp = np.zeros((k.size, 3, 3))
+        comp[:, 0, :] = -np.stack([c2[k], c1[k], c0[k]], axis=1) / c3[k, None]
+        comp[:, 1, 0] = comp[:, 2, 1] = 1.0
+        roots = np.linalg.eigvals(comp)  # (K, 3)
+        real = np.abs(roots.imag) <= 1e-9 * (1.0 + np.abs(roots.real))
+        out[:, k] = np.where(real, roots.real, 0.0).T
+    rest = np.flatnonzero(~cubic)
+    if rest.size:
+        a, b, c = c2[rest], c1[rest], c0[rest]
+        quad = np.abs(a) > 1e-12 * (np.abs(b) / T + np.abs(c) / T ** 2 + 1e-300)
+        disc = b * b - 4 * a * c
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r1 = np.where(quad, (-b + sq) / (2 * a), np.where(b != 0, -c / b, 0.0))
+            r2 = np.where(quad, (-b - sq) / (2 * a), 0.0)
+        ok = ~quad | (disc >= 0)
+        out[0, rest] = np.where(ok, r1, 0.0)
+        out[1, rest] = np.where(ok, r2, 0.0)
+    out = np.where(np.isfinite(out), np.clip(out, 0.0, T), 0.0)
+    return [row.reshape(shape) for row in out]
