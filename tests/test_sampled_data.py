@@ -57,24 +57,39 @@ def _clearance(poly, o, radius) -> float:
     return (-dist if _inside(o, poly) else dist) - radius
 
 
+def _clearance_along(p, u, times, o, radius) -> np.ndarray:
+    """The clearance at each time of ``times`` (G,), vectorized over the grid
+    with the same point-segment distances and crossing-number test."""
+    q = p[None] + times[:, None, None] * u[None]  # (G, 4, 2)
+    a, b = q, np.roll(q, -1, axis=1)
+    ab, ao = b - a, np.asarray(o)[None, None] - a
+    t = np.clip((ao * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
+    dist = np.linalg.norm(a + t[..., None] * ab - np.asarray(o)[None, None], axis=-1).min(axis=1)
+    y1, y2 = a[..., 1], b[..., 1]
+    straddle = (y1 > o[1]) != (y2 > o[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = a[..., 0] + (o[1] - y1) * ab[..., 0] / ab[..., 1]
+    inside = (straddle & (x > o[0])).sum(axis=1) % 2 == 1
+    return np.where(inside, -dist, dist) - radius
+
+
 def _brute_min_over_period(p, u, period, o, radius, grid=400) -> float:
-    """min over t in [0, period] of the clearance, grid plus golden-section refinement."""
-    def f(t):
-        return _clearance([(p[k][0] + t * u[k][0], p[k][1] + t * u[k][1]) for k in range(4)],
-                          o, radius)
-    ts = [period * i / grid for i in range(grid + 1)]
-    vals = [f(t) for t in ts]
-    best = min(vals)
-    for i in range(1, grid):
-        if vals[i] <= vals[i - 1] and vals[i] <= vals[i + 1]:
-            lo, hi = ts[i - 1], ts[i + 1]
-            for _ in range(60):
-                m1, m2 = lo + (hi - lo) * 0.382, lo + (hi - lo) * 0.618
-                if f(m1) < f(m2):
-                    hi = m2
-                else:
-                    lo = m1
-            best = min(best, f(0.5 * (lo + hi)))
+    """min over t in [0, period] of the clearance: a grid, then golden-section
+    refinement around every grid minimum."""
+    ts = np.linspace(0.0, period, grid + 1)
+    vals = _clearance_along(p, u, ts, o, radius)
+    best = float(vals.min())
+    local = np.flatnonzero((vals[1:-1] <= vals[:-2]) & (vals[1:-1] <= vals[2:])) + 1
+    for i in local[np.argsort(vals[local])][:4]:
+        lo, hi = ts[i - 1], ts[i + 1]
+        for _ in range(50):
+            m1, m2 = lo + (hi - lo) * 0.382, lo + (hi - lo) * 0.618
+            f1, f2 = _clearance_along(p, u, np.array([m1, m2]), o, radius)
+            if f1 < f2:
+                hi = m2
+            else:
+                lo = m1
+        best = min(best, float(_clearance_along(p, u, np.array([0.5 * (lo + hi)]), o, radius)[0]))
     return best
 
 
