@@ -10,16 +10,18 @@ import numpy as np
 from mjsim.figures import fig_edge_drift, fig_paths_overlay, write_paper_figures
 from mjsim.kinematic import run_kinematic
 from mjsim.metrics import compute_metrics, summary_lines
-from mjsim.runlog import atomic_write_bytes, atomic_write_json
+from mjsim.runlog import RunLog, atomic_write_bytes, atomic_write_json
 from mjsim.scenario import Scenario, scenario_to_toml
 
 if TYPE_CHECKING:
     from mjsim.physics import PhysicsOptions
 
 
-def kinematic_job(scenario: Scenario, out: Path, quiet: bool = False) -> dict[str, Any]:
-    """``mjsim kinematic``: eq. (19) as printed on the single-integrator model."""
-    log = run_kinematic(scenario)
+def kinematic_job(scenario: Scenario, out: Path, quiet: bool = False,
+                  paper_exact: bool = False) -> dict[str, Any]:
+    """``mjsim kinematic``: the guidance on the single-integrator model
+    (``paper_exact``: eq. (19) as printed, see :func:`mjsim.kinematic.run_kinematic`)."""
+    log = run_kinematic(scenario, paper_exact=paper_exact)
     metrics = compute_metrics(log, scenario)
     write_run_inputs(out, scenario, {"mode": "kinematic"})
     log.save(out / "log.npz")
@@ -32,20 +34,9 @@ def kinematic_job(scenario: Scenario, out: Path, quiet: bool = False) -> dict[st
 
 def fly_job(scenario: Scenario, out: Path, options: PhysicsOptions,
             quiet: bool = False) -> dict[str, Any]:
-    """``mjsim fly``: the physics run plus its kinematic twin for comparison.
-
-    The twin runs the same guidance (same safety margins) on the kinematic
-    model, so ``deviation_from_kinematic_max_m`` isolates the plant.
-    """
-    from mjsim.physics import run_physics
-
-    log = run_physics(scenario, options)
-    duration = float(log.t[-1]) if options.duration is None else options.duration
-    twin = run_kinematic(scenario, duration=duration, with_safety=options.with_safety)
-    metrics = compute_metrics(log, scenario)
-    n = min(len(log.t), len(twin.t))
-    metrics["deviation_from_kinematic_max_m"] = float(
-        np.linalg.norm(log.p[:n] - twin.p[:n], axis=2).max())
+    """``mjsim fly``: the physics run plus its kinematic twin for comparison
+    (:func:`fly_with_twin`), with log, model, metrics and figures in ``out``."""
+    log, twin, metrics = fly_with_twin(scenario, options)
     write_run_inputs(out, scenario, {"mode": "physics", "with_safety": options.with_safety,
                                      "payload_mass": options.payload_mass,
                                      "compensation": options.compensation})
@@ -58,6 +49,30 @@ def fly_job(scenario: Scenario, out: Path, options: PhysicsOptions,
     if not quiet:
         _print_summary(metrics, log.events, f"{out}/metrics.json, log.npz and figures")
     return metrics
+
+
+def fly_with_twin(scenario: Scenario,
+                  options: PhysicsOptions) -> tuple[RunLog, RunLog, dict[str, Any]]:
+    """The physics run, its kinematic twin and the metrics of the physics run.
+
+    The twin flies the same guidance (same safety margins) on the kinematic
+    model for as long as the physics run lasted (``options.duration`` when
+    given), so ``deviation_from_kinematic_max_m``, the largest xy distance
+    between the two formations at equal times [m], isolates the plant.
+
+    Returns:
+        (physics log, twin log, metrics.json payload with that deviation).
+    """
+    from mjsim.physics import run_physics
+
+    log = run_physics(scenario, options)
+    duration = float(log.t[-1]) if options.duration is None else options.duration
+    twin = run_kinematic(scenario, duration=duration, with_safety=options.with_safety)
+    metrics = compute_metrics(log, scenario)
+    n = min(len(log.t), len(twin.t))
+    metrics["deviation_from_kinematic_max_m"] = float(
+        np.linalg.norm(log.p[:n] - twin.p[:n], axis=2).max())
+    return log, twin, metrics
 
 
 def _print_summary(metrics: dict[str, Any], events: list[str], written: str) -> None:

@@ -80,7 +80,13 @@ def standoff_state(p: np.ndarray, scenario: Scenario) -> tuple[np.ndarray, np.nd
 
 
 def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
-    """The metrics.json payload for one run (kinematic or physics)."""
+    """The metrics.json payload for one run (kinematic or physics).
+
+    ``arrival_time_s`` [s] is the first sample time from which both the
+    centroid and the standoff error stay below :data:`CONVERGENCE_TOL_M` to
+    the end of the run (the last entry into the converged set); None when the
+    run ends unconverged, so it is set exactly when ``converged`` is true.
+    """
     p = log.p
     d = scenario.edge_length
     g = scenario.guidance
@@ -91,6 +97,8 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
     clearance = obstacle_clearances(p, scenario)
     centroid_err, standoff_err = standoff_state(p, scenario)
     converged = (centroid_err < CONVERGENCE_TOL_M) & (standoff_err < CONVERGENCE_TOL_M)
+    outside = np.flatnonzero(~converged)  # samples not (yet, or no longer) converged
+    arrival_index = (outside[-1] + 1 if outside.size else 0) if converged[-1] else None
 
     short = centroid_err > scenario.target.standoff_radius
     deadlock_at = detect_deadlock(log.t, p, short, scenario.sim.deadlock_time,
@@ -126,6 +134,7 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
         "deadlock_time_s": deadlock_at,
         "shape_in_bounds": bool(diag13.min() >= g.delta_min and diag13.max() <= g.delta_max),
         "converged": bool(converged[-1]),
+        "arrival_time_s": None if arrival_index is None else float(log.t[arrival_index]),
     }
     if "edge_projection_m" in log.extra:
         metrics["edge_projection_max_m"] = float(log.extra["edge_projection_m"].max())

@@ -1,4 +1,8 @@
-"""``report.png`` and ``summary.md`` of a payload sweep (see :mod:`mjsim.sweep`)."""
+"""``report.png`` and ``summary.md`` of a payload sweep (see :mod:`mjsim.sweep`).
+
+Reads outcomes of :mod:`mjsim.batch` whose spec columns are ``payload_mass_kg``
+and ``compensation``.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ from mjsim.metrics import ALTITUDE_LOSS_M, is_safe
 from mjsim.runlog import atomic_write_bytes
 
 if TYPE_CHECKING:
-    from mjsim.sweep import RunOutcome
+    from mjsim.batch_store import RunOutcome
 
 DPI = 110
 TABLE_HEADER = ("| mass [kg] | status | safe | min clearance [m] | collisions "
@@ -24,6 +28,14 @@ def run_is_safe(outcome: RunOutcome) -> bool:
     """Finished and :func:`mjsim.metrics.is_safe` (stable, no collision,
     every clearance > 0, altitude held)."""
     return outcome.status == "ok" and outcome.metrics is not None and is_safe(outcome.metrics)
+
+
+def _mass(outcome: RunOutcome) -> float:
+    return float(outcome.spec.columns["payload_mass_kg"])
+
+
+def _mode(outcome: RunOutcome) -> str:
+    return str(outcome.spec.columns["compensation"])
 
 
 def _min_clearance(m: dict[str, Any]) -> float:
@@ -50,8 +62,8 @@ PANELS: tuple[tuple[str, str, Callable[[dict[str, Any]], float]], ...] = (
 
 def _by_mode(outcomes: Sequence[RunOutcome]) -> dict[str, list[RunOutcome]]:
     modes: dict[str, list[RunOutcome]] = {}
-    for o in sorted(outcomes, key=lambda o: o.spec.payload_mass_kg):
-        modes.setdefault(o.spec.compensation, []).append(o)
+    for o in sorted(outcomes, key=_mass):
+        modes.setdefault(_mode(o), []).append(o)
     return modes
 
 
@@ -68,7 +80,7 @@ def write_report(outcomes: Sequence[RunOutcome], path: Path, title: str) -> Path
     for ax, (name, unit, value) in zip(axes, PANELS):
         for mode, runs in modes.items():
             ok = [o for o in runs if o.status == "ok" and o.metrics is not None]
-            x = [o.spec.payload_mass_kg for o in ok]
+            x = [_mass(o) for o in ok]
             y = [float(value(o.metrics)) for o in ok]  # type: ignore[arg-type]
             ax.plot(x, y, "o-", ms=4, label=f"compensation = {mode}")
             bad = [(xi, yi) for xi, yi, o in zip(x, y, ok) if not run_is_safe(o)]
@@ -94,7 +106,7 @@ def write_report(outcomes: Sequence[RunOutcome], path: Path, title: str) -> Path
 
 def largest_safe_mass(runs: Sequence[RunOutcome]) -> float | None:
     """Largest requested payload mass [kg] among the safe runs, or None."""
-    safe = [o.spec.payload_mass_kg for o in runs if run_is_safe(o)]
+    safe = [_mass(o) for o in runs if run_is_safe(o)]
     return max(safe) if safe else None
 
 
@@ -122,8 +134,8 @@ def summary_text(outcomes: Sequence[RunOutcome], title: str, duration_s: float,
             lines.append("Largest safe payload mass: **none** (no run was safe).")
         else:
             lines.append(f"Largest safe payload mass: **{best:g} kg**.")
-            below = [o.spec.payload_mass_kg for o in runs
-                     if o.spec.payload_mass_kg < best and not run_is_safe(o)]
+            below = [_mass(o) for o in runs
+                     if _mass(o) < best and not run_is_safe(o)]
             if below:
                 lines.append("Not monotone: unsafe or failed below it at "
                              + ", ".join(f"{m:g}" for m in below) + " kg.")
@@ -132,10 +144,10 @@ def summary_text(outcomes: Sequence[RunOutcome], title: str, duration_s: float,
             m = o.metrics
             if o.status != "ok" or m is None:
                 error = str(o.error).replace("|", "\\|")
-                lines.append(f"| {o.spec.payload_mass_kg:g} | failed: {error} | no | | | | | | | |")
+                lines.append(f"| {_mass(o):g} | failed: {error} | no | | | | | | | |")
                 continue
             status = "unstable" if m.get("unstable") else "ok"
-            cells = [f"{o.spec.payload_mass_kg:g}", status, "yes" if run_is_safe(o) else "no",
+            cells = [f"{_mass(o):g}", status, "yes" if run_is_safe(o) else "no",
                      _cell(_min_clearance(m), "+.3f"), _cell(_key("collisions")(m), ".0f")]
             cells += [_cell(_key(name, scale)(m), fmt) for name, scale, fmt in (
                 ("edge_length_drift_max_m", 1.0, ".2e"), ("tracking_error_rms_mps", 1.0, ".3f"),

@@ -17,30 +17,25 @@ from pathlib import Path
 
 import pytest
 
-from mjsim import sweep
+from mjsim import batch, sweep
+from mjsim.batch import RunOutcome
+from mjsim.batch_store import read_results_csv
 from mjsim.jobs import fly_job
 from mjsim.physics import PhysicsOptions
 from mjsim.scenario import Scenario
-from mjsim.sweep import (
-    RunOutcome,
-    RunSpec,
-    SweepInputError,
-    parse_mass_spec,
-    read_results_csv,
-    run_sweep,
-)
+from mjsim.sweep import SweepInputError, parse_mass_spec, run_sweep
 from mjsim.sweep_report import largest_safe_mass, summary_text
 
 DURATION = 0.3
 REPO = Path(__file__).resolve().parents[1]
-SESSION_CODE = sweep.code_version()
+SESSION_CODE = batch.code_version()
 
 
 @pytest.fixture(autouse=True)
 def one_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
     """Others edit the working tree while tests run: in this process the manifest
     sees one code version (subprocesses run from a snapshot, see below)."""
-    monkeypatch.setattr(sweep, "code_version", lambda: dict(SESSION_CODE))
+    monkeypatch.setattr(batch, "code_version", lambda: dict(SESSION_CODE))
 
 
 def _snapshot(tmp_path: Path) -> Path:
@@ -298,12 +293,12 @@ def test_other_scenario_or_code_is_refused_without_force(
     moved = paper.with_overrides(**{"target.standoff_radius": 1.5})
     with pytest.raises(SweepInputError, match="target.standoff_radius"):
         _sweep(moved, out, (0.0,), ("none",))
-    real = sweep.code_version
-    monkeypatch.setattr(sweep, "code_version",
+    real = batch.code_version
+    monkeypatch.setattr(batch, "code_version",
                         lambda: {**real(), "source_sha256": "0" * 64})
-    with pytest.raises(SweepInputError, match="swept with other code"):
+    with pytest.raises(SweepInputError, match="sweep run with other code"):
         _sweep(paper, out, (0.0,), ("none",))
-    monkeypatch.setattr(sweep, "code_version", real)
+    monkeypatch.setattr(batch, "code_version", real)
 
     assert sweep.main(["--payload-mass", "0", "--compensation", "none", "--duration", "0.35",
                        "--out", str(out)]) == 2
@@ -321,7 +316,7 @@ def test_other_scenario_or_code_is_refused_without_force(
 
 def _outcome(mass: float, mode: str, collisions: int = 0, clearance: float = 1.0,
              unstable: bool = False, failed: bool = False) -> RunOutcome:
-    spec = RunSpec(sweep.run_id(mass, mode), mass, mode)
+    spec = sweep.grid_point(mass, mode)
     if failed:
         return RunOutcome(spec, "failed", error="RuntimeError: boom")
     metrics = {"obstacle_clearance_min_m": [clearance, 2.0], "collisions": collisions,
