@@ -250,6 +250,7 @@ def run_batch(folder: BatchFolder, tasks: Sequence[RunTask], *, settings_toml: s
               summarize: Callable[[list[dict[str, Any]]], dict[str, Any]] | None = None,
               workers: int = 1, scheduler: str | None = None, force: bool = False,
               progress: bool = True,
+              prepare: Callable[[], None] | None = None,
               report: Callable[[tuple[RunOutcome, ...], dict[str, str]], None] | None = None,
               echo: Callable[[str], None] | None = print) -> BatchResult:
     """Run every task not yet committed in ``folder.out`` and commit each as it finishes.
@@ -264,8 +265,10 @@ def run_batch(folder: BatchFolder, tasks: Sequence[RunTask], *, settings_toml: s
             with ``scheduler``.
         scheduler: Dask scheduler address (``tcp://host:port``).
         progress: tqdm bar on stderr (shown on a terminal only).
-        report: Called with all committed outcomes (table order) and the code
-            version, still under the folder lock, when there are any.
+        prepare: Called under the folder lock once the manifest has accepted
+            the folder, before any run (e.g. to write the run inputs there).
+        report: Called with all committed outcomes (table order, possibly
+            none) and the code version, still under the folder lock.
         echo: Where one-line status messages go (None: nowhere).
 
     Raises:
@@ -278,6 +281,8 @@ def run_batch(folder: BatchFolder, tasks: Sequence[RunTask], *, settings_toml: s
         version = code_version()
         fingerprint = folder.check_manifest(settings_toml, settings_name, specs, force, version,
                                             manifest_extra, summarize)
+        if prepare is not None:
+            prepare()
         committed = folder.load_committed(fingerprint)
 
         def done(spec: RunSpec) -> bool:
@@ -317,7 +322,7 @@ def run_batch(folder: BatchFolder, tasks: Sequence[RunTask], *, settings_toml: s
             finally:
                 bar.close()
         outcomes = tuple(sorted(committed.values(), key=lambda o: folder.order(o.spec)))
-        if report is not None and outcomes:
+        if report is not None:
             report(outcomes, version)
     return BatchResult(folder.out, len(tasks), executed, len(tasks) - len(pending), failed,
                        outcomes, version, aborted)

@@ -217,6 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="payload-mass sweep (local pool or Dask cluster)")
     _add_sweep_arguments(p)
 
+    p = sub.add_parser("campaign", help="a guidance law over many scenarios (generated or "
+                       "a folder), kinematic and/or physics")
+    _add_campaign_arguments(p)
+
     p = sub.add_parser("model", help="export the assembled MJCF scene")
     scenario_arg(p)
     p.add_argument("--out", required=True, help="scene XML path")
@@ -241,6 +245,12 @@ def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
     from mjsim.sweep import add_cli_arguments
+
+    add_cli_arguments(parser)
+
+
+def _add_campaign_arguments(parser: argparse.ArgumentParser) -> None:
+    from mjsim.campaign import add_cli_arguments
 
     add_cli_arguments(parser)
 

@@ -258,6 +258,9 @@ def run_sweep(scenario: Scenario, out: Path, masses: Sequence[float],
     def write_report(outcomes: tuple[RunOutcome, ...], version: dict[str, str]) -> None:
         from mjsim.sweep_report import write_report, write_summary
 
+        if not outcomes:
+            return
+
         write_report(outcomes, folder.out / "report.png", scenario.name)
         write_summary(outcomes, folder.out / "summary.md", scenario.name,
                       scenario.sim.duration, version)
