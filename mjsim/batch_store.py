@@ -221,7 +221,8 @@ class BatchFolder:
             settings_toml: What all runs share, as TOML (the sweep's scenario,
                 the campaign's options); its first differing line is named
                 when a folder is refused.
-            settings_name: What the settings are called in that message.
+            settings_name: How that message names settings that differ, e.g.
+                "a different scenario".
             specs: The runs requested now. The manifest lists the union with
                 the runs recorded before, so the table may also hold
                 committed runs of earlier invocations.
@@ -242,7 +243,7 @@ class BatchFolder:
             if old.get("settings_sha256") != fingerprint.settings_sha256 and not force:
                 change = _first_difference(str(old.get("settings_toml", "")), settings_toml)
                 raise BatchInputError(
-                    f"--out: '{self.out}' holds a {self.kind} of a different {settings_name} "
+                    f"--out: '{self.out}' holds a {self.kind} of {settings_name} "
                     f"({change}); use another --out or pass --force")
             if old_code.get("source_sha256") != fingerprint.source_sha256 and not force:
                 raise BatchInputError(

@@ -248,7 +248,7 @@ def run_campaign(scenarios: Sequence[CampaignScenario], out: Path, *,
 
     result = run_batch(
         folder, _tasks(scenarios, modes, guidance), settings_toml=settings,
-        settings_name="settings",
+        settings_name="different settings",
         manifest_extra={"options": {"guidance": guidance, "duration_s": sorted(durations),
                                     "modes": list(modes)}},
         workers=resolve_workers(workers), scheduler=scheduler, force=force, progress=progress,

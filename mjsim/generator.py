@@ -57,9 +57,9 @@ from mjsim.scenario import Scenario, ScenarioError, parse_scenario, scenario_to_
 
 CLEARANCE_EXTRA_M = 0.10
 """Default clearance on top of the base scenario's physics margins [m]."""
-PLACEMENT_TRIES = 200
+PLACEMENT_TRIES = 100
 """Draws per obstacle before its scenario is redrawn."""
-SCENARIO_TRIES = 1000
+SCENARIO_TRIES = 100
 """Redraws of one scenario before the options are reported as infeasible."""
 MAX_SCENARIOS = 10_000
 """Largest --n (names carry four digits)."""
@@ -173,10 +173,10 @@ def _place_obstacles(rng: np.random.Generator, count: int, start: np.ndarray,
         for _ in range(PLACEMENT_TRIES):
             center = _uniform_in(rng, options.obstacle_region)
             radius = rng.uniform(*options.obstacle_radius)
-            if (signed_distance_to_polygon(start, center) - radius >= clearance
-                    and np.linalg.norm(center - target) - radius >= standoff + clearance
-                    and all(np.linalg.norm(center - c) - radius - r >= options.obstacle_gap
-                            for c, r in placed)):
+            if (math.dist(center, target) - radius >= standoff + clearance  # cheap tests first
+                    and all(math.dist(center, c) - radius - r >= options.obstacle_gap
+                            for c, r in placed)
+                    and signed_distance_to_polygon(start, center) - radius >= clearance):
                 placed.append((center, radius))
                 break
         else:

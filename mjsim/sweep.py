@@ -266,7 +266,8 @@ def run_sweep(scenario: Scenario, out: Path, masses: Sequence[float],
                       scenario.sim.duration, version)
 
     result = run_batch(
-        folder, tasks, settings_toml=scenario_to_toml(scenario), settings_name="scenario",
+        folder, tasks, settings_toml=scenario_to_toml(scenario),
+        settings_name="a different scenario",
         manifest_extra={"scenario_name": scenario.name,
                         "options": {"with_safety": True, "duration_s": scenario.sim.duration}},
         summarize=_grid_summary, workers=workers, scheduler=scheduler, force=force,

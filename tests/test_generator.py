@@ -1,0 +1,193 @@
+"""mjsim.generator: determinism, the prefix property, validity, the documented
+clearances (checked with geometry written here), option errors (exit 2)."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mjsim import cli
+from mjsim.generator import (
+    GeneratorError,
+    GeneratorOptions,
+    generate_scenario,
+    generate_scenarios,
+    write_scenarios,
+)
+from mjsim.scenario import Scenario, load_scenario, parse_scenario, scenario_to_toml
+
+N = 40
+SEED = 11
+
+
+@pytest.fixture(scope="module")
+def scenarios(paper: Scenario) -> list[Scenario]:
+    return generate_scenarios(paper, GeneratorOptions(), N, SEED)
+
+
+def _segment_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from point q to the segment ab."""
+    ab = b - a
+    s = min(1.0, max(0.0, float(np.dot(q - a, ab) / np.dot(ab, ab))))
+    return float(np.hypot(*(a + s * ab - q)))
+
+
+def _inside(q: np.ndarray, ring: np.ndarray) -> bool:
+    """q strictly inside a convex ring (either orientation): all edge cross products agree."""
+    signs = [np.sign((b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0]))
+             for a, b in zip(ring, np.roll(ring, -1, axis=0))]
+    return all(s > 0 for s in signs) or all(s < 0 for s in signs)
+
+
+def _polygon_distance(q: np.ndarray, ring: np.ndarray) -> float:
+    """Distance from q to the filled polygon (0 inside), by brute force over the edges."""
+    if _inside(q, ring):
+        return 0.0
+    return min(_segment_distance(q, a, b) for a, b in zip(ring, np.roll(ring, -1, axis=0)))
+
+
+def test_same_seed_same_scenarios_and_prefix(paper: Scenario,
+                                             scenarios: list[Scenario]) -> None:
+    again = generate_scenarios(paper, GeneratorOptions(), N, SEED)
+    assert [scenario_to_toml(s) for s in again] == [scenario_to_toml(s) for s in scenarios]
+    prefix = generate_scenarios(paper, GeneratorOptions(), 7, SEED)
+    assert [scenario_to_toml(s) for s in prefix] == [scenario_to_toml(s) for s in scenarios[:7]]
+    assert scenario_to_toml(generate_scenario(paper, GeneratorOptions(), SEED, 23)) \
+        == scenario_to_toml(scenarios[23])
+    other = generate_scenarios(paper, GeneratorOptions(), 7, SEED + 1)
+    assert all(a.obstacles != b.obstacles for a, b in zip(other, scenarios))
+    assert len({s.name for s in scenarios}) == N and scenarios[3].name == f"seed{SEED}-0003"
+
+
+def test_every_scenario_is_valid_and_keeps_the_base_settings(
+        paper: Scenario, scenarios: list[Scenario], tmp_path: Path) -> None:
+    paths = write_scenarios(scenarios, tmp_path)
+    for scenario, path in zip(scenarios, paths):
+        assert path == tmp_path / f"{scenario.name}.toml"
+        loaded = load_scenario(path)  # the parser validates it again from the file
+        assert scenario_to_toml(loaded) == scenario_to_toml(scenario)
+        for section in ("guidance", "safety", "payload", "flight", "sim"):
+            assert getattr(scenario, section) == getattr(paper, section)
+        assert scenario.target.standoff_radius == paper.target.standoff_radius
+        raw = tomllib.loads(path.read_text())
+        assert parse_scenario(raw).obstacles == scenario.obstacles
+
+
+def test_draws_stay_in_their_ranges(scenarios: list[Scenario]) -> None:
+    o = GeneratorOptions()
+    counts = set()
+    for s in scenarios:
+        p = s.formation.array
+        edges = np.linalg.norm(p - np.roll(p, -1, axis=0), axis=1)
+        np.testing.assert_allclose(edges, 2.0, atol=1e-12)  # the paper's d
+        np.testing.assert_allclose(p.mean(axis=0), o.start_center, atol=1e-12)
+        # UAV 2 -> 3 runs along +x in the paper's square; rotated by the heading.
+        heading = math.atan2(p[2, 1] - p[1, 1], p[2, 0] - p[1, 0])
+        assert abs(heading) <= o.max_heading
+        x, y = s.target.position
+        assert o.target_region[0] <= x <= o.target_region[1]
+        assert o.target_region[2] <= y <= o.target_region[3]
+        counts.add(len(s.obstacles))
+        for ob in s.obstacles:
+            assert o.obstacle_radius[0] <= ob.radius <= o.obstacle_radius[1]
+            assert o.obstacle_region[0] <= ob.center[0] <= o.obstacle_region[1]
+            assert o.obstacle_region[2] <= ob.center[1] <= o.obstacle_region[3]
+    assert counts == {2, 3, 4, 5}
+    headings = [math.atan2(*(s.formation.array[2] - s.formation.array[1])[::-1])
+                for s in scenarios]
+    assert max(headings) > 0.2 and min(headings) < -0.2  # the whole range is used
+
+
+WHOLE_FIELD = GeneratorOptions(obstacle_region=(0.0, 12.0, 0.0, 8.0), obstacle_gap=0.05)
+"""Obstacles anywhere, start square and standoff circle included: every rule must bind."""
+
+
+@pytest.mark.parametrize("options", [GeneratorOptions(), WHOLE_FIELD], ids=["default", "field"])
+def test_documented_clearances_hold(paper: Scenario, options: GeneratorOptions) -> None:
+    """C = obstacle_margin + vehicle_radius + clearance_extra (0.28 m) from the start
+    polygon and outside the standoff circle; obstacle surfaces obstacle_gap apart."""
+    clearance = paper.safety.obstacle_margin + paper.safety.vehicle_radius + 0.1
+    assert clearance == pytest.approx(0.28)
+    closest = {"start": math.inf, "target": math.inf, "gap": math.inf}
+    for s in generate_scenarios(paper, options, N, SEED):
+        ring = s.formation.array
+        target = np.array(s.target.position)
+        for k, ob in enumerate(s.obstacles):
+            c = np.array(ob.center)
+            to_start = _polygon_distance(c, ring) - ob.radius
+            assert to_start >= clearance - 1e-12, (s.name, k, to_start)
+            for vertex in ring:  # the hardpoints, for the vehicle discs
+                assert np.hypot(*(vertex - c)) - ob.radius >= clearance - 1e-12
+            to_target = np.hypot(*(c - target)) - ob.radius - s.target.standoff_radius
+            assert to_target >= clearance - 1e-12, (s.name, k, to_target)
+            for other in s.obstacles[k + 1:]:
+                gap = np.hypot(*(c - np.array(other.center))) - ob.radius - other.radius
+                assert gap >= options.obstacle_gap - 1e-12, (s.name, k, gap)
+                closest["gap"] = min(closest["gap"], gap)
+            closest["start"] = min(closest["start"], to_start)
+            closest["target"] = min(closest["target"], to_target)
+    if options is WHOLE_FIELD:  # the rules bind: draws do come that close
+        assert closest["start"] < clearance + 0.05 and closest["target"] < clearance + 0.05
+        assert closest["gap"] < options.obstacle_gap + 0.05
+
+
+def test_options_change_the_draws(paper: Scenario) -> None:
+    options = GeneratorOptions(obstacle_count=(1, 1), obstacle_radius=(0.5, 0.5),
+                               max_heading=0.0, target_region=(10, 10, 4, 4))
+    for s in generate_scenarios(paper, options, 5, 0):
+        assert len(s.obstacles) == 1 and s.obstacles[0].radius == 0.5
+        assert s.target.position == (10.0, 4.0)
+        np.testing.assert_allclose(s.formation.array, paper.formation.array, atol=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, option", [
+    ({"obstacle_count": (5, 2)}, "--obstacles"),
+    ({"obstacle_count": (-1, 2)}, "--obstacles"),
+    ({"obstacle_radius": (0.0, 1.0)}, "--obstacle-radius"),
+    ({"obstacle_radius": (1.0, 0.5)}, "--obstacle-radius"),
+    ({"obstacle_region": (5.0, 4.0, 0.0, 1.0)}, "--obstacle-region"),
+    ({"target_region": (0.0, 1.0, math.nan, 1.0)}, "--target-region"),
+    ({"max_heading": -0.1}, "--max-heading"),
+    ({"obstacle_gap": -0.1}, "--obstacle-gap"),
+    ({"clearance_extra": math.inf}, "--clearance-extra"),
+])
+def test_bad_options_name_the_option(kwargs: dict, option: str) -> None:
+    with pytest.raises(GeneratorError) as info:
+        GeneratorOptions(**kwargs)
+    assert str(info.value).startswith(f"{option}: ") and "\n" not in str(info.value)
+
+
+def test_infeasible_options_are_reported(paper: Scenario) -> None:
+    crowded = GeneratorOptions(obstacle_count=(3, 3), obstacle_region=(5.0, 5.1, 4.0, 4.1))
+    with pytest.raises(GeneratorError, match=r"^--obstacle-region: no room for 3 obstacles"):
+        generate_scenarios(paper, crowded, 1, 0)
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["--n", "3", "--obstacles", "5,2"], "--obstacles"),
+    (["--n", "3", "--obstacles", "2.5,3"], "--obstacles"),
+    (["--n", "3", "--obstacle-radius", "0.3"], "--obstacle-radius"),
+    (["--n", "3", "--obstacle-region", "a,b,c,d"], "--obstacle-region"),
+    (["--n", "3", "--target-region", "9,8,1,2"], "--target-region"),
+    (["--n", "3", "--max-heading=-1"], "--max-heading"),
+    (["--n", "3", "--start-center", "1,2,3"], "--start-center"),
+    (["--n", "3", "--obstacle-gap=-1"], "--obstacle-gap"),
+    (["--n", "3", "--obstacles", "4,4", "--obstacle-region", "5,5.1,4,4.1"],
+     "--obstacle-region"),
+    (["--n", "0"], "--n"),
+    (["--n", "two"], "--n"),
+    (["--n", "3", "--seed=-2"], "--seed"),
+    (["--seed", "1"], "--n"),
+])
+def test_cli_option_errors_exit_2_before_any_work(
+        argv: list[str], option: str, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    assert cli.main(["campaign", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {option}: ") and err.count("\n") == 1, err
+    assert not out.exists()
