@@ -328,14 +328,13 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.description = ("Fly a guidance law over many scenarios (generated, or a folder "
                           "of TOMLs) in kinematic and/or physics mode. " + EXIT_HELP)
-    parser.add_argument("--n", metavar="N", help="number of generated scenarios")
-    parser.add_argument("--seed", metavar="S",
-                        help="generator seed (default 0); --n 100 is a prefix of --n 200")
-    parser.add_argument("--scenarios", metavar="FOLDER",
-                        help="run every *.toml in FOLDER instead of generating (not with --n)")
-    parser.add_argument("--base", metavar="SCENARIO",
-                        help="scenario whose non-geometric settings the generated ones keep "
-                             "(default: the paper's)")
+    for flag, metavar, text in (
+            ("--n", "N", "number of generated scenarios"),
+            ("--seed", "S", "generator seed (default 0); --n 100 is a prefix of --n 200"),
+            ("--scenarios", "FOLDER", "run every *.toml in FOLDER instead of generating"),
+            ("--base", "SCENARIO", "scenario whose non-geometric settings the generated ones "
+                                   "keep (default: the paper's)")):
+        parser.add_argument(flag, metavar=metavar, help=text)
     parser.add_argument("--mode", choices=("kinematic", "fly", "both"), default="both",
                         help="kinematic model, MuJoCo physics, or both (default)")
     parser.add_argument("--paper-exact", action="store_true",

@@ -255,39 +255,34 @@ def write_scenarios(scenarios: list[Scenario], folder: Path) -> list[Path]:
 # ---------------------------------------------------------------- command line
 
 
+CLI_OPTIONS: tuple[tuple[str, str, int, str, str], ...] = (
+    ("--obstacles", "obstacle_count", 2, "MIN,MAX", "obstacle count range, inclusive"),
+    ("--obstacle-radius", "obstacle_radius", 2, "MIN,MAX", "obstacle radius range [m]"),
+    ("--obstacle-region", "obstacle_region", 4, "XMIN,XMAX,YMIN,YMAX",
+     "box of obstacle centres [m]"),
+    ("--start-center", "start_center", 2, "X,Y", "centre of the start square [m]"),
+    ("--max-heading", "max_heading", 1, "RAD", "start square rotated uniformly within +-RAD"),
+    ("--target-region", "target_region", 4, "XMIN,XMAX,YMIN,YMAX", "box of targets [m]"),
+    ("--obstacle-gap", "obstacle_gap", 1, "M", "smallest distance between obstacle surfaces [m]"),
+    ("--clearance-extra", "clearance_extra", 1, "M",
+     "start and standoff clearance on top of the base's obstacle_margin + vehicle_radius [m]"),
+)
+"""The generator's command-line options: flag, GeneratorOptions field, how many
+comma-separated numbers, metavar, help."""
+
+
+def _dest(flag: str) -> str:
+    return flag.lstrip("-").replace("-", "_")
+
+
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """The generator's options (``mjsim campaign``), parsed by :func:`options_from_args`."""
-    d = GeneratorOptions()
+    defaults = GeneratorOptions()
     group = parser.add_argument_group("scenario generator (without --scenarios)")
-    group.add_argument("--obstacles", metavar="MIN,MAX",
-                       help=f"obstacle count range, inclusive (default: {_shown(d.obstacle_count)})")
-    group.add_argument("--obstacle-radius", metavar="MIN,MAX",
-                       help=f"obstacle radius range [m] (default: {_shown(d.obstacle_radius)})")
-    group.add_argument("--obstacle-region", metavar="XMIN,XMAX,YMIN,YMAX",
-                       help="box of obstacle centres [m] "
-                            f"(default: {_shown(d.obstacle_region)})")
-    group.add_argument("--start-center", metavar="X,Y",
-                       help=f"centre of the start square [m] (default: {_shown(d.start_center)})")
-    group.add_argument("--max-heading", metavar="RAD",
-                       help="start square rotated uniformly within +-RAD "
-                            f"(default: {d.max_heading:g})")
-    group.add_argument("--target-region", metavar="XMIN,XMAX,YMIN,YMAX",
-                       help=f"box of targets [m] (default: {_shown(d.target_region)})")
-    group.add_argument("--obstacle-gap", metavar="M",
-                       help="smallest distance between obstacle surfaces [m] "
-                            f"(default: {d.obstacle_gap:g})")
-    group.add_argument("--clearance-extra", metavar="M",
-                       help="start and standoff clearance on top of the base's obstacle_margin "
-                            f"+ vehicle_radius [m] (default: {d.clearance_extra:g})")
-
-
-def _shown(values: tuple[float, ...]) -> str:
-    return ",".join(f"{v:g}" for v in values)
-
-
-GENERATOR_OPTIONS = ("obstacles", "obstacle_radius", "obstacle_region", "start_center",
-                     "max_heading", "target_region", "obstacle_gap", "clearance_extra")
-"""argparse destinations of the generator's options."""
+    for flag, name, _, metavar, text in CLI_OPTIONS:
+        value = getattr(defaults, name)
+        shown = ",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else f"{value:g}"
+        group.add_argument(flag, metavar=metavar, help=f"{text} (default: {shown})")
 
 
 def _numbers(text: str, option: str, count: int) -> tuple[float, ...]:
@@ -309,21 +304,13 @@ def options_from_args(args: argparse.Namespace) -> GeneratorOptions:
         GeneratorError: malformed or out-of-range value, naming the option.
     """
     changes: dict[str, Any] = {}
-    for dest, option, count, name in (
-            ("obstacles", "--obstacles", 2, "obstacle_count"),
-            ("obstacle_radius", "--obstacle-radius", 2, "obstacle_radius"),
-            ("obstacle_region", "--obstacle-region", 4, "obstacle_region"),
-            ("start_center", "--start-center", 2, "start_center"),
-            ("max_heading", "--max-heading", 1, "max_heading"),
-            ("target_region", "--target-region", 4, "target_region"),
-            ("obstacle_gap", "--obstacle-gap", 1, "obstacle_gap"),
-            ("clearance_extra", "--clearance-extra", 1, "clearance_extra")):
-        text = getattr(args, dest, None)
+    for flag, name, count, _, _ in CLI_OPTIONS:
+        text = getattr(args, _dest(flag), None)
         if text is None:
             continue
-        values = _numbers(text, option, count)
+        values = _numbers(text, flag, count)
         if name == "obstacle_count":
-            _require(all(v.is_integer() for v in values), option, "must be whole numbers",
+            _require(all(v.is_integer() for v in values), flag, "must be whole numbers",
                      values)
             values = tuple(int(v) for v in values)
         changes[name] = values[0] if count == 1 else values
@@ -331,6 +318,5 @@ def options_from_args(args: argparse.Namespace) -> GeneratorOptions:
 
 
 def given_options(args: argparse.Namespace) -> list[str]:
-    """The generator options given on the command line, as ``--name``."""
-    return ["--" + dest.replace("_", "-") for dest in GENERATOR_OPTIONS
-            if getattr(args, dest, None) is not None]
+    """The generator options given on the command line, as their flags."""
+    return [flag for flag, *_ in CLI_OPTIONS if getattr(args, _dest(flag), None) is not None]

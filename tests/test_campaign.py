@@ -8,15 +8,13 @@ import json
 import math
 import os
 import re
-import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from batch_helpers import kill_after_first_commit, snapshot
 
 from mjsim import batch, cli
 from mjsim.batch import BatchResult, RunOutcome, RunSpec
@@ -27,7 +25,6 @@ from mjsim.metrics import compute_metrics
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario, load_scenario, scenario_to_toml
 
-REPO = Path(__file__).resolve().parents[1]
 SESSION_CODE = batch.code_version()
 DURATION = 1.0
 ROOT2 = math.sqrt(2.0)
@@ -217,54 +214,14 @@ def test_bad_scenario_folder_exits_2_naming_file_and_key(
 # ---------------------------------------------------------------- resume after SIGKILL
 
 
-def _snapshot(tmp_path: Path) -> Path:
-    root = tmp_path / "src"
-    for name in ("mjsim", "controllers", "models"):
-        shutil.copytree(REPO / name, root / name,
-                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-    return root
-
-
-def _live_group_members(pgid: int) -> list[int]:
-    live = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            live.append(int(stat.parent.name))
-    return live
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_killed_campaign_resumes_with_one_row_per_run(tmp_path: Path) -> None:
     out = tmp_path / "campaign"
     argv = [sys.executable, "-m", "mjsim.campaign", "--n", "3", "--seed", "2", "--mode", "both",
             "--duration", str(DURATION), "--out", str(out)]
-    src = _snapshot(tmp_path)
+    src = snapshot(tmp_path)
     env = {**os.environ, "PYTHONPATH": str(src)}
-    proc = subprocess.Popen([*argv, "--workers", "2"], cwd=src, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)
-    try:
-        deadline = time.monotonic() + 120
-        while (not list(out.glob("runs/*/run.json")) and proc.poll() is None
-               and time.monotonic() < deadline):
-            time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)  # the parent only; its pool workers are orphaned
-        proc.wait(10)
-        stderr = proc.stderr.read().decode(errors="replace")  # type: ignore[union-attr]
-        done = {p.parent.name for p in out.glob("runs/*/run.json")}
-        assert 1 <= len(done) < 6, f"kill missed the window ({len(done)} of 6); {stderr}"
-        deadline = time.monotonic() + 10
-        while _live_group_members(proc.pid) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not _live_group_members(proc.pid)
-    finally:
-        if _live_group_members(proc.pid):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.stderr.close()  # type: ignore[union-attr]
+    done = kill_after_first_commit([*argv, "--workers", "2"], src, out, 6)
     stamps = {i: (out / "runs" / i / "run.json").stat().st_mtime_ns for i in done}
 
     resume = subprocess.run([*argv, "--workers", "1"], cwd=src, env=env, capture_output=True,

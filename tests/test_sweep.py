@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from batch_helpers import kill_after_first_commit, snapshot
 
 from mjsim import batch, sweep
 from mjsim.batch import RunOutcome
@@ -27,7 +25,6 @@ from mjsim.sweep import SweepInputError, parse_mass_spec, run_sweep
 from mjsim.sweep_report import largest_safe_mass, summary_text
 
 DURATION = 0.3
-REPO = Path(__file__).resolve().parents[1]
 SESSION_CODE = batch.code_version()
 
 
@@ -36,15 +33,6 @@ def one_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
     """Others edit the working tree while tests run: in this process the manifest
     sees one code version (subprocesses run from a snapshot, see below)."""
     monkeypatch.setattr(batch, "code_version", lambda: dict(SESSION_CODE))
-
-
-def _snapshot(tmp_path: Path) -> Path:
-    """A frozen copy of the code, so two sweep processes see the same source hash."""
-    root = tmp_path / "src"
-    for name in ("mjsim", "controllers", "models"):
-        shutil.copytree(REPO / name, root / name,
-                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-    return root
 
 
 def _sweep_argv(src: Path, argv: list[str]) -> dict:
@@ -128,52 +116,15 @@ def test_run_metrics_equal_fly_job(paper: Scenario, tmp_path: Path) -> None:
 # ---------------------------------------------------------------- resume after SIGKILL
 
 
-def _live_group_members(pgid: int) -> list[int]:
-    """Processes of group ``pgid`` that are not zombies (Linux /proc)."""
-    live = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            live.append(int(stat.parent.name))
-    return live
-
-
-def _committed(out: Path) -> set[str]:
-    return {p.parent.name for p in out.glob("runs/*/run.json")}
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_killed_sweep_resumes_with_one_row_per_run(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     total = 5
     argv = ["--payload-mass", "0:1:0.25", "--compensation", "feedforward",
             "--duration", str(DURATION), "--out", str(out)]
-    src = _snapshot(tmp_path)
-    proc = subprocess.Popen(**_sweep_argv(src, argv + ["--workers", "2"]),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)
-    try:
-        deadline = time.monotonic() + 60
-        while not _committed(out) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)  # the parent only; its pool workers are orphaned
-        proc.wait(10)
-        stderr = proc.stderr.read().decode(errors="replace")  # type: ignore[union-attr]
-        done = _committed(out)
-        assert 1 <= len(done) < total, f"kill missed the window ({len(done)} of {total} " \
-                                       f"done); stderr: {stderr}"
-        # Orphaned pool workers notice and exit (they poll their parent every 0.5 s).
-        deadline = time.monotonic() + 10
-        while _live_group_members(proc.pid) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not _live_group_members(proc.pid)
-    finally:
-        if _live_group_members(proc.pid):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.stderr.close()  # type: ignore[union-attr]
+    src = snapshot(tmp_path)
+    done = kill_after_first_commit(_sweep_argv(src, argv + ["--workers", "2"])["args"], src,
+                                   out, total)
 
     if (out / "results.csv").exists():  # the table never lists a run twice, even mid-sweep
         ids = [r["run_id"] for r in read_results_csv(out / "results.csv")]
@@ -222,7 +173,7 @@ def test_serial_pool_and_dask_give_identical_tables(tmp_path: Path) -> None:
     """In one process from a frozen copy of the code: pytest's own modules may be
     older than the files that pool and Dask workers import."""
     pytest.importorskip("distributed")
-    src = _snapshot(tmp_path)
+    src = snapshot(tmp_path)
     env = {**os.environ, "PYTHONPATH": str(src)}
     done = subprocess.run([sys.executable, "-c", _EXECUTORS_DRIVER, str(tmp_path),
                            str(DURATION)], cwd=src, env=env, capture_output=True, text=True,
