@@ -174,59 +174,65 @@ def _thumbnail(ax: Any, run: RunOutcome, folder: BatchFolder) -> bool:
         ax.plot(p[:, k, 0], p[:, k, 1], color=UAV_COLORS[k], lw=0.7)
     ax.add_patch(Polygon(scenario.formation.array, closed=True, fill=False, color="k", lw=1.0))
     ax.add_patch(Polygon(p[-1], closed=True, fill=False, color="red", lw=1.2))
+    points = np.concatenate([p.reshape(-1, 2), scenario.formation.array,
+                             [np.add(target.position, target.standoff_radius),
+                              np.subtract(target.position, target.standoff_radius)]]
+                            + [[np.add(o.center, o.radius), np.subtract(o.center, o.radius)]
+                               for o in scenario.obstacles])
+    low, high = points.min(axis=0) - 0.3, points.max(axis=0) + 0.3
+    ax.set_xlim(low[0], high[0])
+    ax.set_ylim(low[1], high[1])
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
+    contacts = (run.metrics or {}).get("collisions")
     ax.set_title(f"{run.spec.run_id}\n{run_outcome(run).replace('_', ' ')}, "
-                 f"min clearance {_number(_clearance(run), '+.2f')} m", fontsize=7)
+                 f"min clearance {_number(_clearance(run), '+.2f')} m"
+                 + (f", {contacts} contacts" if contacts else ""), fontsize=7)
     return True
 
 
 def write_report(outcomes: Sequence[RunOutcome], folder: BatchFolder, guidance: str) -> None:
     """``DIR/report.png``: per mode the histograms of the minimum clearance and of
     the arrival time, then thumbnails of the worst runs (black: start polygon,
-    red: final polygon, coloured: the UAVs' paths)."""
+    red: final polygon, coloured: the UAVs' paths, dashed: the standoff circle)."""
     from matplotlib.figure import Figure  # no pyplot: no global figure state
 
     modes = by_mode(outcomes)
-    bad = [r for runs in modes.values() for r in _worst_first(runs) if r.metrics]
-    bad.sort(key=lambda r: SEVERITY.index(run_outcome(r)))
+    bad = sorted((r for runs in modes.values() for r in _worst_first(runs) if r.metrics),
+                 key=lambda r: SEVERITY.index(run_outcome(r)))
     shown = bad[:MAX_THUMBNAILS]
     thumb_rows = math.ceil(len(shown) / THUMBNAIL_COLUMNS)
-    panels = 2 * len(modes)  # two histograms per mode on the first row
-    # Grid columns: a histogram spans THUMBNAIL_COLUMNS of them, a thumbnail `panels`.
-    fig = Figure(figsize=(15, 3.4 + 2.4 * thumb_rows))
-    grid = fig.add_gridspec(1 + thumb_rows, panels * THUMBNAIL_COLUMNS,
-                            height_ratios=[1.35] + [1.0] * thumb_rows)
-
-    def panel(row: int, index: int, span: int) -> Any:
-        return fig.add_subplot(grid[row, index * span:(index + 1) * span])
-
+    fig = Figure(figsize=(15, 3.2 + 2.3 * thumb_rows), layout="constrained")
+    top, bottom = (fig.subfigures(2, 1, height_ratios=[3.2, 2.3 * thumb_rows])
+                   if thumb_rows else (fig, None))
+    histograms = np.atleast_1d(top.subplots(1, 2 * len(modes)))
     for i, (mode, runs) in enumerate(modes.items()):
         measured = [r.metrics for r in runs if r.metrics]
         clear = np.array([min_clearance(m) for m in measured], dtype=float)
         clear = clear[np.isfinite(clear)]
         arrival = [m["arrival_time_s"] for m in measured if m.get("arrival_time_s") is not None]
-        ax = panel(0, 2 * i, THUMBNAIL_COLUMNS)
+        ax = histograms[2 * i]
         ax.hist(clear, bins=30, color="tab:blue")
         ax.axvline(0.0, color="red", lw=1.0)
         ax.set_title(f"{mode}: min clearance ({len(clear)} runs)", fontsize=9)
         ax.set_xlabel("[m]")
-        ax = panel(0, 2 * i + 1, THUMBNAIL_COLUMNS)
+        ax = histograms[2 * i + 1]
         ax.hist(arrival, bins=30, color="tab:green")
         ax.set_title(f"{mode}: arrival time ({len(arrival)} of {len(runs)} arrived)",
                      fontsize=9)
         ax.set_xlabel("[s]")
-    for j, run in enumerate(shown):
-        row, col = divmod(j, THUMBNAIL_COLUMNS)
-        ax = panel(1 + row, col, panels)
-        if not _thumbnail(ax, run, folder):
+    if bottom is not None:
+        thumbs = np.atleast_1d(bottom.subplots(thumb_rows, THUMBNAIL_COLUMNS)).ravel()
+        for ax in thumbs:
             ax.set_axis_off()
+        for ax, run in zip(thumbs, shown):
+            if _thumbnail(ax, run, folder):
+                ax.set_axis_on()
     law = "paper-exact eq. (19)" if guidance == GUIDANCE_PAPER_EXACT else "default guidance"
     fig.suptitle(f"campaign ({law}): {len(outcomes)} runs; "
-                 + (f"{len(shown)} of {len(bad)} runs that did not arrive safely shown"
-                    if bad else "every run arrived safely"), fontsize=11)
-    fig.tight_layout()
+                 + (f"{len(shown)} of the {len(bad)} runs that did not arrive safely shown, "
+                    "worst first" if bad else "every run arrived safely"), fontsize=11)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)
     atomic_write_bytes(folder.out / "report.png", buffer.getvalue())
