@@ -70,7 +70,7 @@ def cmd_kinematic(args: argparse.Namespace) -> int:
 
     scenario = _scenario(args, {"sim.duration": args.duration})
     out = writable_dir(Path(args.out))
-    metrics = kinematic_job(scenario, out)
+    metrics = kinematic_job(scenario, out, paper_exact=args.paper_exact)
     return _exit_status(metrics, allow_unsafe=args.allow_unsafe)
 
 
@@ -188,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_arg(p)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--duration", type=_positive_float, help="simulated time [s]")
+    p.add_argument("--paper-exact", action="store_true",
+                   help="eq. (19) exactly as printed, without the sampled-data safety layer")
     p.add_argument("--allow-unsafe", action="store_true",
                    help="exit 0 even if a clearance is negative")
     p.set_defaults(func=cmd_kinematic)

@@ -122,6 +122,8 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
     final = p[-1]
     metrics: dict[str, Any] = {
         "mode": log.mode,
+        # Logs written before the sampled-data guidance existed ran eq. (19) as printed.
+        "guidance": str(log.extra.get("guidance", "paper-exact")),
         "scenario": scenario.name,
         "duration_s": float(log.t[-1]),
         "wall_time_s": float(log.wall_time_s),
@@ -146,6 +148,9 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
         "converged": bool(converged[-1]),
         "arrival_time_s": None if arrival_index is None else float(log.t[arrival_index]),
     }
+    if "zoh_scale" in log.extra:
+        metrics["zoh_scaled_steps"] = int((log.extra["zoh_scale"] < 1.0).sum())
+        metrics["qp_relaxed_steps"] = int(log.extra["qp_relaxed"].sum())
     if "edge_projection_m" in log.extra:
         metrics["edge_projection_max_m"] = float(log.extra["edge_projection_m"].max())
     if log.mode == "physics":

@@ -36,7 +36,7 @@ from controllers.geometry import (
 from controllers.vehicle import QuadrotorParams
 from controllers.velocity_integral import VelocityIntegral
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
-from mjsim.guidance import qp_params
+from mjsim.guidance import guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
@@ -191,6 +191,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     lam = np.zeros((samples, m_obs, 2))
     slack = np.zeros((samples, 2))
     fallback = np.zeros(samples, dtype=bool)
+    zoh_log = np.ones(samples)
+    relaxed_log = np.zeros(samples, dtype=bool)
     hard_log = np.zeros((samples, 4, 3))
     # The hardpoints' xy at every physics step, for the clearance between
     # samples: after each mj_step, site_xpos holds the state that step
@@ -261,6 +263,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
 
         t[k] = data.time
         u_log[k], cmd_log[k], slack[k] = u, v_cmd, result.slack
+        zoh_log[k], relaxed_log[k] = result.zoh_scale, result.relaxed
         if use_reference:
             ref_log[k] = reference
         if options.record_state:
@@ -326,6 +329,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         "altitude_ref_m": np.array(scenario.formation.altitude),
         "compensation": np.array(compensation),
         "with_safety": np.array(int(options.with_safety)),
+        "guidance": np.array(guidance_name(paper_exact=not options.with_safety)),
+        "zoh_scale": zoh_log[:n],
+        "qp_relaxed": relaxed_log[:n],
         "guidance_input": np.array("reference" if use_reference else "measured"),
         "flight_kernel": np.array(kernel_name),
     }
