@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -18,8 +18,15 @@ import numpy as np
 
 from controllers.geometry import EDGES, is_convex_ring, signed_distance_to_polygon
 
-EDGE_TOLERANCE_M = 1e-6
-"""Largest allowed spread of the four initial edge lengths [m]."""
+EDGE_TOLERANCE_M = 1e-3
+"""Largest accepted spread of the four typed edge lengths [m]. Within it the
+positions are moved onto the nearest ring with equal edges
+(:func:`project_to_ring`) and the correction is reported in
+``Scenario.notes``; beyond it they are refused."""
+
+EDGE_EXACT_M = 1e-12
+"""Spread of the edge lengths [m] up to which positions are kept as given:
+rounding of exact input (a computed square has ~1e-16 m)."""
 
 COMPENSATION_MODES = ("none", "feedforward")
 
@@ -50,8 +57,12 @@ class Obstacle:
 class Formation:
     """Initial ring of UAVs 1..4 (ring order) and flight altitude.
 
+    A file gives either ``positions`` or a square (:func:`square_positions`):
+    ``center``, ``heading`` and ``edge_length``; both are stored as positions.
+
     Attributes:
-        positions: Initial hardpoint positions, 4 x (x, y) [m].
+        positions: Initial hardpoint positions, 4 x (x, y) [m], with equal
+            edges (typed ones are moved onto the nearest such ring).
         altitude: Hardpoint height above the floor [m].
     """
 
@@ -65,7 +76,7 @@ class Formation:
 
     @property
     def edge_length(self) -> float:
-        """d: mean of the four initial edge lengths [m] (they agree to 1e-6)."""
+        """d: mean of the four initial edge lengths [m] (they agree to 1e-12)."""
         p = self.array
         return float(np.mean(np.linalg.norm(p[EDGES[:, 0]] - p[EDGES[:, 1]], axis=1)))
 
@@ -219,6 +230,9 @@ class Scenario:
     flight: Flight = field(default_factory=Flight)
     sim: Sim = field(default_factory=Sim)
     source: str = "<memory>"
+    notes: tuple[str, ...] = field(default=(), compare=False)
+    """One-line notes of corrections made while loading (e.g. typed positions
+    moved onto the exact ring), for the CLI to print; not part of equality."""
 
     @property
     def edge_length(self) -> float:
@@ -254,7 +268,10 @@ class Scenario:
             if not isinstance(table, dict):
                 raise ScenarioError(f"{dotted}: cannot override inside {section!r}")
             table[key or section] = _as_toml_value(value)
-        return parse_scenario(raw, source=self.source)
+        parsed = parse_scenario(raw, source=self.source)
+        # Notes on the formation as loaded go stale once it is overridden.
+        kept = () if any(k.partition(".")[0] == "formation" for k in changes) else self.notes
+        return replace(parsed, notes=kept + parsed.notes)
 
 
 def _as_toml_value(value: Any) -> Any:
@@ -321,7 +338,7 @@ def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
     name = top.string("name", default=Path(source).stem if source != "<memory>" else "scenario")
 
     formation = top.table("formation", required=True)
-    positions = formation.points("positions", count=4)
+    positions, notes = _formation_positions(formation)
     form = Formation(positions=positions, altitude=formation.number("altitude", Formation.altitude))
     formation.finish()
 
@@ -352,9 +369,118 @@ def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
     top.finish()
 
     scenario = Scenario(name=name, formation=form, target=tgt, obstacles=tuple(obstacles),
-                        source=source, **sections)
+                        source=source, notes=notes, **sections)
     validate(scenario)
     return scenario
+
+
+SQUARE_KEYS = ("center", "heading", "edge_length")
+"""The square form of ``[formation]``, the alternative to ``positions``."""
+
+
+def square_positions(center: tuple[float, float], heading: float,
+                     edge_length: float) -> tuple[tuple[float, float], ...]:
+    """UAVs 1..4 on a square of side ``edge_length`` [m] about ``center`` [m].
+
+    With forward f = (cos heading, sin heading) and left l = f turned by
+    +90 deg, UAV 1 is rear-left, 2 rear-right, 3 front-right, 4 front-left:
+    p = center + d/2 (-f + l, -f - l, f - l, f + l), counter-clockwise, the
+    1-3 diagonal from rear-left to front-right. Heading 0 [rad] faces +x and
+    gives the paper's order: center (2, 4) and d = 2 are Section IV's
+    (1, 5), (1, 3), (3, 3), (3, 5).
+    """
+    half = edge_length / 2
+    fx, fy = math.cos(heading) * half, math.sin(heading) * half
+    lx, ly = -fy, fx
+    cx, cy = center
+    return ((cx - fx + lx, cy - fy + ly), (cx - fx - lx, cy - fy - ly),
+            (cx + fx - lx, cy + fy - ly), (cx + fx + lx, cy + fy + ly))
+
+
+def _formation_positions(table: _Table) -> tuple[tuple[tuple[float, float], ...], tuple[str, ...]]:
+    """Positions from ``[formation]`` (either form), moved onto the exact ring,
+    and the notes of any correction."""
+    square = [k for k in SQUARE_KEYS if k in table.raw]
+    if "positions" in table.raw and square:
+        raise ScenarioError(f"formation: give either positions or the square "
+                            f"({', '.join(SQUARE_KEYS)}), not both "
+                            f"(got positions and {', '.join(square)})")
+    if not square:
+        if "positions" not in table.raw:
+            raise ScenarioError("formation.positions: missing required key (or give the "
+                                "square: formation.center, formation.edge_length, "
+                                "formation.heading)")
+        typed = table.points("positions", count=4)
+        return _exact_ring(typed, "formation.positions")
+    center = table.point("center")
+    edge_length = table.number("edge_length")
+    heading = table.number("heading", 0.0)
+    _check(edge_length > 0, "formation.edge_length", "must be positive", edge_length)
+    return square_positions(center, heading, edge_length), ()
+
+
+def project_to_ring(p: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, float]:
+    """The ring with four equal edges nearest to p (4, 2) in least squares [m].
+
+    Minimises sum_k |q_k - p_k|^2 over q and d subject to |q_i - q_j| = d
+    on the ring edges: each step solves that problem with the constraints
+    linearised at the current q (a 5 x 5 KKT system in the multipliers,
+    whose sum is 0 because d is free); at its fixed point q - p lies in the
+    span of the constraint gradients, the first-order condition of the
+    nearest ring. Converges in 2-3 steps for spreads up to EDGE_TOLERANCE_M.
+
+    Returns:
+        (q, d): q (4, 2) [m] and the common edge length [m].
+    """
+    p = np.asarray(p, dtype=float)
+    q = p.copy()
+    d = float(np.mean(np.linalg.norm(p[EDGES[:, 0]] - p[EDGES[:, 1]], axis=1)))
+    for _ in range(iterations):
+        diff = q[EDGES[:, 0]] - q[EDGES[:, 1]]
+        lengths = np.linalg.norm(diff, axis=1)
+        unit = diff / lengths[:, None]
+        jac = np.zeros((4, 8))  # d|q_i - q_j| / dq
+        for row, (i, j) in enumerate(EDGES):
+            jac[row, 2 * i:2 * i + 2] = unit[row]
+            jac[row, 2 * j:2 * j + 2] = -unit[row]
+        # q_new = p + J^T lam, d_new = d + delta with
+        # J (q_new - q) - delta = -(lengths - d) and sum(lam) = 0.
+        rhs = jac @ (q - p).ravel() - (lengths - d)
+        kkt = np.zeros((5, 5))
+        kkt[:4, :4] = jac @ jac.T
+        kkt[:4, 4] = -1.0
+        kkt[4, :4] = 1.0
+        sol = np.linalg.solve(kkt, np.append(rhs, 0.0))
+        q_new = p + (jac.T @ sol[:4]).reshape(4, 2)
+        d += float(sol[4])
+        step = float(np.abs(q_new - q).max())
+        q = q_new
+        if step <= 1e-15 * max(1.0, float(np.abs(p).max())):
+            break
+    return q, d
+
+
+def _exact_ring(typed: tuple[tuple[float, float], ...], key: str
+                ) -> tuple[tuple[tuple[float, float], ...], tuple[str, ...]]:
+    """Typed positions, checked, and moved onto the exact ring when their edges
+    differ by more than EDGE_EXACT_M (up to EDGE_TOLERANCE_M)."""
+    p = np.array(typed, dtype=float)
+    edges = np.linalg.norm(p[EDGES[:, 0]] - p[EDGES[:, 1]], axis=1)
+    _check(float(edges.min()) > 0, key, "UAV positions must be distinct", typed)
+    _check(is_convex_ring(p), key,
+           "must be a convex ring in ring order (edges 1-2, 2-3, 3-4, 4-1 without crossing)",
+           typed)
+    spread = float(edges.max() - edges.min())
+    _check(spread <= EDGE_TOLERANCE_M, key,
+           f"edge lengths must agree within {EDGE_TOLERANCE_M:g} m, "
+           f"they are {np.round(edges, 9).tolist()}", typed)
+    if spread <= EDGE_EXACT_M:
+        return typed, ()
+    q, d = project_to_ring(p)
+    moved = float(np.linalg.norm(q - p, axis=1).max())
+    note = (f"{key}: edge lengths differed by {spread:.3g} m; moved onto the nearest ring "
+            f"with equal edges d = {d:.9g} m (largest correction {moved:.3g} m)")
+    return tuple((float(x), float(y)) for x, y in q), (note,)
 
 
 class _Table:
@@ -466,9 +592,9 @@ def validate(s: Scenario) -> None:
     _check(is_convex_ring(p), "formation.positions",
            "must be a convex ring in ring order (edges 1-2, 2-3, 3-4, 4-1 without crossing)",
            s.formation.positions)
-    _check(float(edges.max() - edges.min()) <= EDGE_TOLERANCE_M, "formation.positions",
-           f"edge lengths must agree within {EDGE_TOLERANCE_M:g} m, "
-           f"they are {np.round(edges, 9).tolist()}", s.formation.positions)
+    _check(float(edges.max() - edges.min()) <= EDGE_EXACT_M, "formation.positions",
+           f"edge lengths must agree within {EDGE_EXACT_M:g} m, "
+           f"they are {np.round(edges, 15).tolist()}", s.formation.positions)
     d = s.edge_length
 
     g = s.guidance

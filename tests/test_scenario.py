@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import copy
 import math
+import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from mjsim.scenario import ScenarioError, load_scenario, parse_scenario
+from mjsim.scenario import ScenarioError, load_scenario, parse_scenario, scenario_to_toml
 
 PAPER_POSITIONS = [[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]]
 BASE: dict[str, Any] = {
@@ -115,6 +116,8 @@ def test_base_mapping_is_valid(tmp_path: Path) -> None:
 BOWTIE = [PAPER_POSITIONS[i] for i in (0, 2, 1, 3)]
 DART = [[0.0, 0.0], [2.0, 1.0], [4.0, 0.0], [2.0, 3.0]]
 RECT_1E5 = [[1.0, 5.00001], [1.0, 3.0], [3.0, 3.0], [3.0, 5.00001]]  # spread 1e-5 m
+RECT_2E3 = [[1.0, 5.002], [1.0, 3.0], [3.0, 3.0], [3.0, 5.002]]  # spread 2e-3 m
+SQUARE = {"center": [2.0, 4.0], "heading": 0.3, "edge_length": 2.0, "altitude": 1.5}
 
 BAD_CASES = [
     # (id, mapping, expected key prefix, exact message fragment)
@@ -153,9 +156,28 @@ BAD_CASES = [
      "without crossing) (got ((1.0, 5.0), (3.0, 3.0), (1.0, 3.0), (3.0, 5.0)))")),
     ("coincident", changed("formation.positions", [[1.0, 5.0], [1.0, 5.0], [3.0, 3.0], [3.0, 5.0]]),
      "formation.positions", "formation.positions: UAV positions must be distinct"),
-    ("unequal-edges", changed("formation.positions", RECT_1E5), "formation.positions",
-     ("formation.positions: edge lengths must agree within 1e-06 m, they are "
-     "[2.00001, 2.0, 2.00001, 2.0]")),
+    ("unequal-edges", changed("formation.positions", RECT_2E3), "formation.positions",
+     ("formation.positions: edge lengths must agree within 0.001 m, they are "
+     "[2.002, 2.0, 2.002, 2.0]")),
+    ("both-forms", changed("formation.center", [2.0, 4.0]), "formation",
+     ("formation: give either positions or the square (center, heading, edge_length), "
+      "not both (got positions and center)")),
+    ("no-positions", changed("formation.positions", DELETE), "formation.positions",
+     "formation.positions: missing required key (or give the square"),
+    ("square-without-center", changed("formation", {"heading": 0.3, "edge_length": 2.0}),
+     "formation.center", "formation.center: missing required key"),
+    ("square-without-edge", changed("formation", {"center": [2.0, 4.0]}),
+     "formation.edge_length", "formation.edge_length: missing required key"),
+    ("square-edge-zero", changed("formation", {**SQUARE, "edge_length": 0.0}),
+     "formation.edge_length", "formation.edge_length: must be positive (got 0.0)"),
+    ("square-heading-string", changed("formation", {**SQUARE, "heading": "north"}),
+     "formation.heading", "formation.heading: expected a number, got 'north'"),
+    ("square-heading-nan", changed("formation", {**SQUARE, "heading": math.nan}),
+     "formation.heading", "formation.heading: must be finite, got nan"),
+    ("square-unknown-key", changed("formation", {**SQUARE, "yaw": 0.3}),
+     "formation.yaw", "formation.yaw: unknown key (value 0.3)"),
+    ("square-too-long", changed("formation", {**SQUARE, "edge_length": 1.9}),
+     "guidance.delta_max", "guidance.delta_max: must be < 2 d = 3.7999"),
     ("overlap-obstacle", changed("obstacles.0.center", [3.2, 4.0]), "obstacles[0]",
      "obstacles[0]: start not in the safe set: the payload polygon is -0.3 m from the obstacle"),
     ("obstacle-inside-polygon", changed("obstacles", [{"center": [2.0, 4.0], "radius": 0.1}]),
@@ -258,6 +280,125 @@ def test_accepted_formations(tmp_path: Path, positions: list[list[float]]) -> No
     ring = s.formation.positions
     edges = [math.dist(a, b) for a, b in zip(ring, ring[1:] + ring[:1])]
     assert s.edge_length == pytest.approx(np.mean(edges), rel=1e-15)  # the mean, a few ulps
+
+
+# ---------------------------------------------------------------- the square form and typed rings
+
+
+def test_square_heading_zero_is_the_paper_square(tmp_path: Path) -> None:
+    data = changed("formation", {"center": [2.0, 4.0], "heading": 0.0, "edge_length": 2.0})
+    s = load_scenario(write(tmp_path, data))
+    np.testing.assert_array_equal(s.formation.array, PAPER_POSITIONS)  # exact: cos 0, sin 0
+    assert s.notes == ()
+    # heading defaults to 0
+    del data["formation"]["heading"]
+    assert load_scenario(write(tmp_path, data)).formation == s.formation
+
+
+@pytest.mark.parametrize("heading", [0.3, -2.0, math.pi / 2, 3.0])
+def test_square_vertices_follow_the_heading(tmp_path: Path, heading: float) -> None:
+    """UAV 1 rear-left, 2 rear-right, 3 front-right, 4 front-left of the heading,
+    at d/2 along and across it: a counter-clockwise square of side d."""
+    d, center = 2.0, np.array([2.0, 4.0])
+    s = load_scenario(write(tmp_path, changed("formation", {
+        "center": center.tolist(), "heading": heading, "edge_length": d})))
+    forward = np.array([math.cos(heading), math.sin(heading)])
+    left = np.array([-forward[1], forward[0]])
+    local = [((q - center) @ forward, (q - center) @ left) for q in s.formation.array]
+    np.testing.assert_allclose(local, [(-1, 1), (-1, -1), (1, -1), (1, 1)], atol=1e-15)
+    ring = s.formation.positions
+    edges = [math.dist(a, b) for a, b in zip(ring, ring[1:] + ring[:1])]
+    np.testing.assert_allclose(edges, d, rtol=1e-15)
+    x, y = np.array(ring).T
+    assert 0.5 * float(x @ np.roll(y, -1) - y @ np.roll(x, -1)) == pytest.approx(d * d)  # CCW
+
+
+def nearest_ring_residual(typed: np.ndarray, q: np.ndarray) -> float:
+    """First-order optimality of q as the nearest equal-edge ring to ``typed``:
+    q - typed must be J^T lam with sum(lam) = 0 (J: gradients of the four edge
+    lengths at q; the common length is free). Returns the least-squares
+    residual of that system [m]."""
+    jac = np.zeros((4, 8))
+    for row, (i, j) in enumerate([(0, 1), (1, 2), (2, 3), (3, 0)]):
+        e = (q[i] - q[j]) / np.linalg.norm(q[i] - q[j])
+        jac[row, 2 * i:2 * i + 2] = e
+        jac[row, 2 * j:2 * j + 2] = -e
+    # lam = N c with N spanning {sum(lam) = 0}.
+    basis = np.array([[1, -1, 0, 0], [0, 1, -1, 0], [0, 0, 1, -1]], dtype=float).T
+    a = jac.T @ basis
+    coef, *_ = np.linalg.lstsq(a, (q - typed).ravel(), rcond=None)
+    return float(np.linalg.norm(a @ coef - (q - typed).ravel()))
+
+
+def test_rotated_square_typed_to_six_decimals_loads_with_a_note(tmp_path: Path) -> None:
+    # A square of side 2 turned by 0.7 rad about a centre that is not itself
+    # a 6-decimal number (about a 6-decimal centre the rounding is symmetric
+    # and the edges stay equal).
+    heading, half = 0.7, 1.0
+    f = np.array([math.cos(heading), math.sin(heading)])
+    lft = np.array([-f[1], f[0]])
+    exact = np.array([2.31415926, 4.27182818]) + half * np.array(
+        [-f + lft, -f - lft, f - lft, f + lft])
+    typed = np.round(exact, 6)
+    typed_edges = np.linalg.norm(typed - np.roll(typed, -1, axis=0), axis=1)
+    assert 1e-6 < typed_edges.max() - typed_edges.min() < 1e-5  # refused before (> 1e-6 m)
+    s = load_scenario(write(tmp_path, changed("formation.positions", typed.tolist())))
+    q = s.formation.array
+    edges = np.linalg.norm(q - np.roll(q, -1, axis=0), axis=1)
+    assert edges.max() - edges.min() <= 1e-14
+    moved = float(np.linalg.norm(q - typed, axis=1).max())
+    assert 0 < moved <= 1e-6  # the rounding was at most 5e-7 per coordinate
+    assert nearest_ring_residual(typed, q) <= 1e-6 * moved
+    (note,) = s.notes
+    assert "\n" not in note and note.startswith("formation.positions: edge lengths differed by")
+    assert f"largest correction {moved:.3g} m" in note
+    assert f"d = {edges.mean():.9g} m" in note
+
+
+def test_rectangle_within_tolerance_moves_onto_the_nearest_ring(tmp_path: Path) -> None:
+    """2 x 2.00001 m: the nearest ring with equal edges, checked by its
+    first-order conditions and against SLSQP on the same problem."""
+    from scipy.optimize import minimize
+
+    typed = np.array(RECT_1E5)
+    s = load_scenario(write(tmp_path, changed("formation.positions", RECT_1E5)))
+    q = s.formation.array
+    edges = np.linalg.norm(q - np.roll(q, -1, axis=0), axis=1)
+    assert edges.max() - edges.min() <= 1e-14
+    assert nearest_ring_residual(typed, q) <= 1e-12
+
+    def edge_gaps(x: np.ndarray) -> np.ndarray:
+        r = x.reshape(4, 2)
+        e = np.linalg.norm(r - np.roll(r, -1, axis=0), axis=1)
+        return e[1:] - e[0]
+
+    ref = minimize(lambda x: ((x - typed.ravel()) ** 2).sum(), typed.ravel(),
+                   constraints={"type": "eq", "fun": edge_gaps}, method="SLSQP",
+                   options={"ftol": 1e-20, "maxiter": 200})
+    np.testing.assert_allclose(q.ravel(), ref.x, atol=1e-9)
+    assert len(s.notes) == 1
+
+
+def test_exact_positions_carry_no_note_and_notes_survive_overrides(tmp_path: Path) -> None:
+    assert load_scenario().notes == ()
+    s = load_scenario(write(tmp_path, changed("formation.positions", RECT_1E5)))
+    heavier = s.with_overrides(**{"payload.mass": 2.0})
+    assert heavier.notes == s.notes
+    # A new formation replaces the note on the old one.
+    assert s.with_overrides(**{"formation.positions": PAPER_POSITIONS}).notes == ()
+    # Notes are not part of equality; the projected ring round-trips exactly.
+    again = parse_scenario(tomllib.loads(scenario_to_toml(s)), source=s.source)
+    assert again == s and again.notes == ()
+    np.testing.assert_array_equal(again.formation.array, s.formation.array)
+
+
+def test_square_form_round_trips_as_positions(tmp_path: Path) -> None:
+    s = load_scenario(write(tmp_path, changed("formation", dict(SQUARE))))
+    text = scenario_to_toml(s)
+    assert "positions = " in text and "heading" not in text
+    again = parse_scenario(tomllib.loads(text), source=s.source)
+    assert again == s
+    np.testing.assert_array_equal(again.formation.array, s.formation.array)
 
 
 def test_integers_are_numbers(tmp_path: Path) -> None:
