@@ -86,8 +86,9 @@ COLLINEAR_TOL = 1e-9
 collinear; such polygons are refused [-]."""
 
 AREA_TOL = 1e-12
-"""An obstacle polygon with |area| <= AREA_TOL x (bounding-box diagonal)^2 is
-refused as collinear [-]."""
+"""|area| <= AREA_TOL x (bounding-box diagonal)^2 gives a vertex list no
+orientation of its own (a symmetric bow-tie); its turns decide, and the
+list is refused as not convex [-]."""
 
 _UNIT_X = (1.0, 0.0)  # normal of coincident points (any direction is a normal)
 
@@ -206,30 +207,33 @@ def _check_vertices(v: np.ndarray, require_ccw: bool) -> float:
         for j in range(i + 1, k):
             if v[i, 0] == v[j, 0] and v[i, 1] == v[j, 1]:
                 raise PolygonError(f"vertices {i} and {j} coincide at {v[i].tolist()}")
-    area = polygon_area(v)
-    scale = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-    if abs(area) <= AREA_TOL * scale * scale:
-        raise PolygonError("vertices are collinear (zero area)")
-    if require_ccw and area < 0:
-        raise PolygonError("vertices must be counter-clockwise (convex_polygon() takes "
-                           "either orientation)")
-    sign = 1.0 if area > 0 else -1.0
     edges = np.roll(v, -1, axis=0) - v  # edge i runs from vertex i to i + 1
     nxt = np.roll(edges, -1, axis=0)  # the edge leaving vertex i + 1
-    cross = sign * (edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0])
-    lengths = np.linalg.norm(edges, axis=1) * np.linalg.norm(nxt, axis=1)
+    cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]  # the turn at vertex i + 1
+    flat = np.abs(cross) <= COLLINEAR_TOL * np.linalg.norm(edges, axis=1) * np.linalg.norm(
+        nxt, axis=1)
+    if flat.all():
+        raise PolygonError("vertices are collinear (zero area)")
+    for i in np.flatnonzero(flat):
+        raise PolygonError(f"vertices {i}, {(i + 1) % k}, {(i + 2) % k} are collinear")
+    area = polygon_area(v)
+    scale = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    # Orientation: the area's sign, or (a bow-tie has none) the turns' majority.
+    sign = np.sign(area) if abs(area) > AREA_TOL * scale * scale else np.sign(cross.sum())
+    sign = sign if sign != 0 else np.sign(cross[0])
     for i in range(k):
-        corner = (i + 1) % k
-        if abs(cross[i]) <= COLLINEAR_TOL * lengths[i]:
-            raise PolygonError(f"vertices {i}, {corner}, {(i + 2) % k} are collinear")
-        if cross[i] < 0:
-            raise PolygonError(f"not convex: the boundary turns the other way at vertex {corner}")
+        if sign * cross[i] < 0:
+            raise PolygonError(f"not convex: the boundary turns the other way at vertex "
+                               f"{(i + 1) % k}")
     # All turns agree, yet the boundary may still wind twice (a pentagram).
-    turning = np.arctan2(cross, (edges * nxt).sum(axis=1)).sum()
+    turning = np.arctan2(sign * cross, (edges * nxt).sum(axis=1)).sum()
     winding = int(round(turning / (2.0 * math.pi)))
     if winding != 1:
         raise PolygonError(f"self-intersecting: the boundary winds {winding} times around "
                            "its interior")
+    if require_ccw and area < 0:
+        raise PolygonError("vertices must be counter-clockwise (convex_polygon() takes "
+                           "either orientation)")
     return area
 
 
@@ -370,6 +374,19 @@ def ring_distances(p: np.ndarray, obstacle: ConvexObstacle) -> np.ndarray:
     return _pairs(p, obstacle.array).core_distance - obstacle.radius
 
 
+def point_distances(q: np.ndarray, obstacle: ConvexObstacle) -> np.ndarray:
+    """Signed distance from points to the obstacle: sd(q, core) - r.
+
+    Args:
+        q: points (..., 2) [m].
+    Returns:
+        (...) [m]; negative inside the obstacle.
+    """
+    q = np.asarray(q, dtype=float)
+    core = _pairs(q.reshape(-1, 1, 2), obstacle.array).core_distance
+    return core.reshape(q.shape[:-1]) - obstacle.radius
+
+
 def vehicle_distances(p: np.ndarray, obstacle: ConvexObstacle,
                       vehicle_radius: float) -> np.ndarray:
     """Signed distance between each vehicle disc (radius r_v around p_k) and the obstacle.
@@ -379,10 +396,7 @@ def vehicle_distances(p: np.ndarray, obstacle: ConvexObstacle,
     Returns:
         (T, 4) [m]: sd(p_k, core) - r - r_v.
     """
-    p = np.asarray(p, dtype=float)
-    points = p.reshape(-1, 1, 2)
-    core = _pairs(points, obstacle.array).core_distance
-    return core.reshape(p.shape[0], 4) - obstacle.radius - vehicle_radius
+    return point_distances(p, obstacle) - vehicle_radius
 
 
 def ring_contact(p: np.ndarray, obstacle: ConvexObstacle) -> Contact:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from controllers.cbf_qp import QpParams
-from mjsim.scenario import Scenario
+from mjsim.scenario import Scenario, require_disc_obstacles
 
 
 def qp_params(scenario: Scenario, with_safety: bool) -> QpParams:
@@ -15,6 +15,7 @@ def qp_params(scenario: Scenario, with_safety: bool) -> QpParams:
             ``vehicle_radius``, the linear class-K term
             ``barrier_linear_gain``). False gives eq. (19) exactly as printed.
     """
+    require_disc_obstacles(scenario)  # until the QP has rows for box and polygon obstacles
     g = scenario.guidance
     margin = scenario.safety.obstacle_margin if with_safety else 0.0
     return QpParams(

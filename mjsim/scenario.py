@@ -16,6 +16,13 @@ from typing import Any
 
 import numpy as np
 
+from controllers.convex import (
+    ConvexObstacle,
+    PolygonError,
+    convex_polygon,
+    point_distances,
+    ring_distances,
+)
 from controllers.geometry import EDGES, is_convex_ring, signed_distance_to_polygon
 
 EDGE_TOLERANCE_M = 1e-3
@@ -51,6 +58,48 @@ class Obstacle:
     center: tuple[float, float]
     radius: float
     height: float = 4.0
+
+
+OBSTACLE_TYPES = ("disc", "circle", "box", "polygon")
+"""``type`` of an ``[[obstacles]]`` entry; "circle" is another name for the
+default "disc"."""
+
+
+@dataclass(frozen=True)
+class PolygonObstacle:
+    """A vertical prism over a convex polygon; a box is stored as its corners.
+
+    Parsed and validated, but not yet flown: every runner refuses a scenario
+    that has one (:func:`require_disc_obstacles`) until the QP has rows for
+    them (``controllers/convex.py`` has the geometry).
+
+    Attributes:
+        vertices: K >= 3 corners, counter-clockwise, (x, y) [m]; strictly
+            convex (no three consecutive corners collinear).
+        height: Prism height for the 3-D model [m].
+    """
+
+    vertices: tuple[tuple[float, float], ...]
+    height: float = 4.0
+
+    @property
+    def convex(self) -> ConvexObstacle:
+        """The footprint as a :class:`~controllers.convex.ConvexObstacle` (radius 0)."""
+        return ConvexObstacle(self.vertices)
+
+
+def box_vertices(center: tuple[float, float], size: tuple[float, float],
+                 yaw: float) -> tuple[tuple[float, float], ...]:
+    """Corners of a box of full side lengths size = (l_x, l_y) [m] about
+    ``center`` [m], turned by ``yaw`` [rad]: counter-clockwise from the
+    corner at (-l_x/2, -l_y/2) in the box frame."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    cx, cy = center
+    corners = []
+    for u, v in ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5)):
+        x, y = u * size[0], v * size[1]
+        corners.append((cx + c * x - s * y, cy + s * x + c * y))
+    return tuple(corners)
 
 
 @dataclass(frozen=True)
@@ -230,6 +279,9 @@ class Scenario:
     flight: Flight = field(default_factory=Flight)
     sim: Sim = field(default_factory=Sim)
     source: str = "<memory>"
+    polygon_obstacles: tuple[PolygonObstacle, ...] = ()
+    """Box and polygon obstacles (``type = "box"`` or ``"polygon"``); discs
+    stay in ``obstacles``. Runners refuse them for now."""
     notes: tuple[str, ...] = field(default=(), compare=False)
     """One-line notes of corrections made while loading (e.g. typed positions
     moved onto the exact ring), for the CLI to print; not part of equality."""
@@ -303,6 +355,9 @@ def scenario_to_toml(s: Scenario) -> str:
     for obstacle in s.obstacles:
         lines += ["", "[[obstacles]]", f"center = {value(obstacle.center)}",
                   f"radius = {value(obstacle.radius)}", f"height = {value(obstacle.height)}"]
+    for polygon in s.polygon_obstacles:  # after the discs, boxes as their corners
+        lines += ["", "[[obstacles]]", 'type = "polygon"', f"vertices = {value(polygon.vertices)}",
+                  f"height = {value(polygon.height)}"]
     for section in ("guidance", "safety", "payload", "flight", "sim"):
         table = getattr(s, section)
         lines += ["", f"[{section}]"]
@@ -349,16 +404,16 @@ def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
     )
     target.finish()
 
-    obstacles = []
+    obstacles, polygons, disc_keys, polygon_keys = [], [], [], []
     for index, entry in enumerate(top.array_of_tables("obstacles")):
-        obstacles.append(
-            Obstacle(
-                center=entry.point("center"),
-                radius=entry.number("radius"),
-                height=entry.number("height", Obstacle.height),
-            )
-        )
+        obstacle = _obstacle(entry)
         entry.finish()
+        if isinstance(obstacle, Obstacle):
+            obstacles.append(obstacle)
+            disc_keys.append(entry.prefix)
+        else:
+            polygons.append(obstacle)
+            polygon_keys.append(entry.prefix)
 
     sections = {}
     for key, cls in (("guidance", Guidance), ("safety", Safety), ("payload", Payload),
@@ -369,9 +424,67 @@ def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
     top.finish()
 
     scenario = Scenario(name=name, formation=form, target=tgt, obstacles=tuple(obstacles),
-                        source=source, notes=notes, **sections)
-    validate(scenario)
+                        polygon_obstacles=tuple(polygons), source=source, notes=notes,
+                        **sections)
+    validate(scenario, obstacle_keys=tuple(disc_keys + polygon_keys))
     return scenario
+
+
+def _obstacle(entry: _Table) -> Obstacle | PolygonObstacle:
+    """One ``[[obstacles]]`` table: a disc (default), a box or a polygon."""
+    kind = entry.string("type", "disc")
+    _check(kind in OBSTACLE_TYPES, entry.key("type"),
+           f"must be one of {', '.join(OBSTACLE_TYPES)}", kind)
+    if kind in ("disc", "circle"):
+        return Obstacle(center=entry.point("center"), radius=entry.number("radius"),
+                        height=entry.number("height", Obstacle.height))
+    if kind == "box":
+        center = entry.point("center")
+        size = entry.point("size")
+        for axis, length in zip("xy", size):
+            _check(length > 0, entry.key("size"), f"l_{axis} must be positive", list(size))
+        vertices = box_vertices(center, size, entry.number("yaw", 0.0))
+    else:
+        vertices = entry.vertices("vertices")
+        try:
+            vertices = convex_polygon(vertices).vertices
+        except PolygonError as err:
+            raise ScenarioError(f"{entry.key('vertices')}: {err} (got "
+                                f"{[list(v) for v in vertices]})") from None
+    return PolygonObstacle(vertices=vertices, height=entry.number("height", PolygonObstacle.height))
+
+
+def _check_obstacle(key: str, obstacle: Obstacle | PolygonObstacle, ring: np.ndarray,
+                    target: tuple[float, float]) -> None:
+    """Size, height, start clear of it, target outside it."""
+    _check(obstacle.height > 0, f"{key}.height", "must be positive", obstacle.height)
+    if isinstance(obstacle, Obstacle):
+        _check(obstacle.radius > 0, f"{key}.radius", "must be positive", obstacle.radius)
+        clearance = signed_distance_to_polygon(ring, np.array(obstacle.center)) - obstacle.radius
+        where, value = f"center {list(obstacle.center)}, radius {obstacle.radius}", obstacle.center
+        gap = math.dist(obstacle.center, target) - obstacle.radius
+    else:
+        convex = obstacle.convex
+        clearance = float(ring_distances(ring[None], convex)[0])
+        where = f"vertices {[list(v) for v in obstacle.vertices]}"
+        value = obstacle.vertices
+        gap = float(point_distances(np.array(target), convex))
+    _check(clearance > 0, key, f"start not in the safe set: the payload polygon is "
+           f"{clearance:.6g} m from the obstacle ({where})", value)
+    _check(gap > 0, key, f"target.position {list(target)} lies inside this obstacle", value)
+
+
+def require_disc_obstacles(s: Scenario) -> None:
+    """Refuse box and polygon obstacles, which the QP has no rows for yet.
+
+    The one check for every runner: ``mjsim.guidance.qp_params``, through
+    which each runner builds its QP, calls it.
+    """
+    if s.polygon_obstacles:
+        raise ScenarioError(
+            f"obstacles: box and polygon obstacles are parsed but not flown yet (the QP has "
+            f"rows for discs only); this scenario has {len(s.polygon_obstacles)} "
+            f"(got {[list(map(list, p.vertices)) for p in s.polygon_obstacles]})")
 
 
 SQUARE_KEYS = ("center", "heading", "edge_length")
@@ -524,6 +637,14 @@ class _Table:
             raise ScenarioError(f"{self.key(name)}: expected {count} [x, y] points, got {value!r}")
         return tuple(_as_point(p, f"{self.key(name)}[{i}]") for i, p in enumerate(value))
 
+    def vertices(self, name: str) -> list[tuple[float, float]]:
+        """A list of at least 3 [x, y] points (convexity is checked by the caller)."""
+        value = self._get(name, None, required=True)
+        if not isinstance(value, list) or len(value) < 3:
+            raise ScenarioError(f"{self.key(name)}: expected a list of >= 3 [x, y] vertices, "
+                                f"got {value!r}")
+        return [_as_point(p, f"{self.key(name)}[{i}]") for i, p in enumerate(value)]
+
     def table(self, name: str, required: bool = False) -> _Table:
         value = self._get(name, {}, required=required)
         return _Table(value, self.key(name))
@@ -577,8 +698,14 @@ def _check(condition: bool, key: str, message: str, value: Any) -> None:
         raise ScenarioError(f"{key}: {message} (got {value!r})")
 
 
-def validate(s: Scenario) -> None:
-    """Raise :class:`ScenarioError` for the first inconsistency found."""
+def validate(s: Scenario, obstacle_keys: tuple[str, ...] | None = None) -> None:
+    """Raise :class:`ScenarioError` for the first inconsistency found.
+
+    Args:
+        obstacle_keys: The key of each of ``s.obstacles + s.polygon_obstacles``
+            in the file (a file may mix the types); default: that order,
+            as :func:`scenario_to_toml` writes them.
+    """
     _check(bool(s.name.strip()), "name", "must not be empty", s.name)
     for index, point in enumerate(s.formation.positions + (s.target.position,)):
         for value in point:
@@ -614,18 +741,15 @@ def validate(s: Scenario) -> None:
 
     _check(s.target.standoff_radius > 0, "target.standoff_radius", "must be positive",
            s.target.standoff_radius)
-    for index, obstacle in enumerate(s.obstacles):
-        key = f"obstacles[{index}]"
-        _check(obstacle.radius > 0, f"{key}.radius", "must be positive", obstacle.radius)
-        _check(obstacle.height > 0, f"{key}.height", "must be positive", obstacle.height)
-        clearance = signed_distance_to_polygon(p, np.array(obstacle.center)) - obstacle.radius
-        _check(clearance > 0, f"{key}",
-               f"start not in the safe set: the payload polygon is {clearance:.6g} m from "
-               f"the obstacle (center {list(obstacle.center)}, radius {obstacle.radius})",
-               obstacle.center)
-        gap = math.dist(obstacle.center, s.target.position) - obstacle.radius
-        _check(gap > 0, f"{key}", f"target.position {list(s.target.position)} lies inside "
-               "this obstacle", obstacle.center)
+    every = s.obstacles + s.polygon_obstacles
+    keys = obstacle_keys or tuple(f"obstacles[{i}]" for i in range(len(every)))
+    for key, obstacle in zip(keys, every):
+        if isinstance(obstacle, PolygonObstacle):
+            try:
+                ConvexObstacle(obstacle.vertices)
+            except PolygonError as err:
+                raise ScenarioError(f"{key}.vertices: {err}") from None
+        _check_obstacle(key, obstacle, p, s.target.position)
 
     sf = s.safety
     _check(sf.obstacle_margin >= 0, "safety.obstacle_margin", "must be >= 0", sf.obstacle_margin)

@@ -35,6 +35,7 @@ from controllers.convex import (
     PolygonError,
     convex_polygon,
     disc,
+    point_distances,
     ring_contact,
     ring_contact_floats,
     ring_distances,
@@ -620,6 +621,7 @@ def test_inflated_adds_to_the_radius() -> None:
     ([[0, 0], [1, 0], [2, 0], [1, 1]], 0.0, "vertices 0, 1, 2 are collinear"),
     ([[0, 0], [1, 0], [1, 1], [1, 1], [0, 1]], 0.0, "vertices 2 and 3 coincide"),
     ([[0, 0], [2, 0], [1, 0.5], [2, 2], [0, 2]], 0.0, "not convex"),
+    ([[0, 0], [1, 1], [1, 0], [0, 1]], 0.0, "not convex"),  # a bow-tie (zero signed area)
     # A pentagram: every turn the same way, but the boundary winds twice.
     ([[math.cos(a), math.sin(a)] for a in np.pi / 2 + 4 * np.pi / 5 * np.arange(5)], 0.0,
      "self-intersecting: the boundary winds 2 times"),
@@ -632,6 +634,18 @@ def test_bad_polygons_are_refused(vertices, radius: float, fragment: str) -> Non
     with pytest.raises(PolygonError) as info:
         convex_polygon(vertices, radius)
     assert fragment in str(info.value) and "\n" not in str(info.value)
+
+
+def test_point_distances_against_point_distance() -> None:
+    rng = np.random.default_rng(13)
+    core = convex_points(rng, 6, np.zeros(2), 2.0)
+    obstacle = convex_polygon(core, 0.2)
+    q = rng.uniform(-3, 3, (5, 7, 2))
+    got = point_distances(q, obstacle)
+    assert got.shape == (5, 7)
+    expected = [[point_signed_distance(core, x) - 0.2 for x in row] for row in q]
+    np.testing.assert_allclose(got, expected, atol=EXACT_TOL)
+    assert (got < 0).any() and (got > 0).any()
 
 
 def test_disc_is_a_point_core() -> None:

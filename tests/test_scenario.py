@@ -118,6 +118,18 @@ DART = [[0.0, 0.0], [2.0, 1.0], [4.0, 0.0], [2.0, 3.0]]
 RECT_1E5 = [[1.0, 5.00001], [1.0, 3.0], [3.0, 3.0], [3.0, 5.00001]]  # spread 1e-5 m
 RECT_2E3 = [[1.0, 5.002], [1.0, 3.0], [3.0, 3.0], [3.0, 5.002]]  # spread 2e-3 m
 SQUARE = {"center": [2.0, 4.0], "heading": 0.3, "edge_length": 2.0, "altitude": 1.5}
+BOX = {"type": "box", "center": [6.0, 4.0], "size": [1.0, 0.6], "yaw": 0.3}
+TRIANGLE = {"type": "polygon", "vertices": [[5.0, 6.0], [6.0, 6.5], [5.2, 7.0]]}
+PENTAGRAM = [[6.0 + math.cos(a), 4.0 + math.sin(a)] for a in
+             (math.pi / 2 + 4 * math.pi / 5 * k for k in range(5))]
+
+
+def with_obstacle(entry: dict[str, Any], index: int = 1) -> dict[str, Any]:
+    """BASE with ``entry`` inserted into [[obstacles]] at ``index``."""
+    data = copy.deepcopy(BASE)
+    data["obstacles"].insert(index, entry)
+    return data
+
 
 BAD_CASES = [
     # (id, mapping, expected key prefix, exact message fragment)
@@ -229,6 +241,66 @@ BAD_CASES = [
     ("bad-compensation", changed("flight.compensation", "full"), "flight.compensation",
      "flight.compensation: must be one of none, feedforward (got 'full')"),
     ("empty-name", changed("name", " "), "name", "name: must not be empty (got ' ')"),
+    # Box and polygon obstacles: the key is the entry's index in the file.
+    ("obstacle-unknown-type", with_obstacle({**BOX, "type": "wall"}), "obstacles[1].type",
+     "obstacles[1].type: must be one of disc, circle, box, polygon (got 'wall')"),
+    ("box-size-zero", with_obstacle({**BOX, "size": [1.0, 0.0]}), "obstacles[1].size",
+     "obstacles[1].size: l_y must be positive (got [1.0, 0.0])"),
+    ("box-size-negative", with_obstacle({**BOX, "size": [-1.0, 1.0]}), "obstacles[1].size",
+     "obstacles[1].size: l_x must be positive (got [-1.0, 1.0])"),
+    ("box-size-missing", with_obstacle({k: v for k, v in BOX.items() if k != "size"}),
+     "obstacles[1].size", "obstacles[1].size: missing required key"),
+    ("box-size-nan", with_obstacle({**BOX, "size": [math.nan, 1.0]}), "obstacles[1].size[0]",
+     "obstacles[1].size[0]: must be finite, got nan"),
+    ("box-yaw-string", with_obstacle({**BOX, "yaw": "0.3"}), "obstacles[1].yaw",
+     "obstacles[1].yaw: expected a number, got '0.3'"),
+    ("box-with-radius", with_obstacle({**BOX, "radius": 0.5}), "obstacles[1].radius",
+     "obstacles[1].radius: unknown key (value 0.5)"),
+    ("polygon-with-center", with_obstacle({**TRIANGLE, "center": [5.0, 6.0]}),
+     "obstacles[1].center", "obstacles[1].center: unknown key"),
+    ("box-height-zero", with_obstacle({**BOX, "height": 0.0}), "obstacles[1].height",
+     "obstacles[1].height: must be positive (got 0.0)"),
+    ("polygon-non-convex", with_obstacle({"type": "polygon", "vertices": [
+        [5.0, 6.0], [7.0, 6.0], [6.0, 6.5], [7.0, 7.0], [5.0, 7.0]]}), "obstacles[1].vertices",
+     "obstacles[1].vertices: not convex: the boundary turns the other way at vertex 2"),
+    ("polygon-self-intersecting", with_obstacle({"type": "polygon", "vertices": PENTAGRAM}),
+     "obstacles[1].vertices", "obstacles[1].vertices: self-intersecting: the boundary winds 2"),
+    ("polygon-bow-tie", with_obstacle({"type": "polygon", "vertices": [
+        [5.0, 6.0], [6.0, 7.0], [6.0, 6.0], [5.0, 7.0]]}), "obstacles[1].vertices",
+     "obstacles[1].vertices: not convex"),
+    ("polygon-collinear", with_obstacle({"type": "polygon", "vertices": [
+        [5.0, 6.0], [6.0, 6.5], [7.0, 7.0]]}), "obstacles[1].vertices",
+     "obstacles[1].vertices: vertices are collinear (zero area) (got [[5.0, 6.0]"),
+    ("polygon-two-vertices", with_obstacle({"type": "polygon", "vertices": [[5.0, 6.0],
+                                                                           [6.0, 6.5]]}),
+     "obstacles[1].vertices",
+     "obstacles[1].vertices: expected a list of >= 3 [x, y] vertices, got [[5.0, 6.0], [6.0, 6.5]]"),
+    ("polygon-duplicate-vertex", with_obstacle({"type": "polygon", "vertices": [
+        [5.0, 6.0], [6.0, 6.0], [6.0, 6.0], [5.0, 7.0]]}), "obstacles[1].vertices",
+     "obstacles[1].vertices: vertices 1 and 2 coincide at [6.0, 6.0]"),
+    ("polygon-nan", with_obstacle({"type": "polygon", "vertices": [
+        [5.0, 6.0], [6.0, math.nan], [5.2, 7.0]]}), "obstacles[1].vertices[1][1]",
+     "obstacles[1].vertices[1][1]: must be finite, got nan"),
+    ("polygon-string", with_obstacle({"type": "polygon", "vertices": [
+        [5.0, 6.0], ["6", 6.5], [5.2, 7.0]]}), "obstacles[1].vertices[1][0]",
+     "obstacles[1].vertices[1][0]: expected a number, got '6'"),
+    ("polygon-3d-vertex", with_obstacle({"type": "polygon", "vertices": [
+        [5.0, 6.0, 1.0], [6.0, 6.5], [5.2, 7.0]]}), "obstacles[1].vertices[0]",
+     "obstacles[1].vertices[0]: expected an [x, y] pair"),
+    ("polygon-missing-vertices", with_obstacle({"type": "polygon"}), "obstacles[1].vertices",
+     "obstacles[1].vertices: missing required key"),
+    ("box-overlaps-start", with_obstacle({"type": "box", "center": [3.2, 4.0],
+                                          "size": [1.0, 1.0]}), "obstacles[1]",
+     "obstacles[1]: start not in the safe set: the payload polygon is -0.3 m from the obstacle"),
+    ("polygon-around-start", with_obstacle({"type": "polygon", "vertices": [
+        [0.0, 2.0], [4.0, 2.0], [4.0, 6.0], [0.0, 6.0]]}, index=0), "obstacles[0]",
+     "obstacles[0]: start not in the safe set: the payload polygon is -3 m"),
+    ("target-in-box", with_obstacle({"type": "box", "center": [10.2, 4.1], "size": [1.0, 1.0]}),
+     "obstacles[1]", "obstacles[1]: target.position [10.0, 4.0] lies inside this obstacle"),
+    # A disc after a box: its key is its index in the file, not among the discs.
+    ("disc-after-box", with_obstacle(BOX, index=0) | {"obstacles": [
+        BOX, BASE["obstacles"][0], {"center": [3.2, 4.0], "radius": 0.5}]}, "obstacles[2]",
+     "obstacles[2]: start not in the safe set: the payload polygon is -0.3 m"),
 ]
 
 
@@ -399,6 +471,76 @@ def test_square_form_round_trips_as_positions(tmp_path: Path) -> None:
     again = parse_scenario(tomllib.loads(text), source=s.source)
     assert again == s
     np.testing.assert_array_equal(again.formation.array, s.formation.array)
+
+
+# ---------------------------------------------------------------- box and polygon obstacles
+
+
+def test_box_and_polygon_obstacles_are_parsed_apart_from_discs(tmp_path: Path) -> None:
+    data = with_obstacle(BOX, index=1)
+    data["obstacles"].append({**TRIANGLE, "vertices": TRIANGLE["vertices"][::-1]})  # clockwise
+    data["obstacles"].append({"type": "circle", "center": [9.0, 7.0], "radius": 0.3})
+    s = load_scenario(write(tmp_path, data))
+    # Discs (default type, and "circle") stay in `obstacles`, in file order.
+    assert [(o.center, o.radius) for o in s.obstacles] == [
+        ((6.0, 5.6), 0.5), ((7.5, 4.0), 0.5), ((6.0, 1.5), 1.0), ((9.0, 7.0), 0.3)]
+    box, triangle = s.polygon_obstacles
+    # The box's corners: centre + R(yaw) (+-l_x/2, +-l_y/2), counter-clockwise.
+    c, sn = math.cos(0.3), math.sin(0.3)
+    rot = np.array([[c, -sn], [sn, c]])
+    expected = [np.array([6.0, 4.0]) + rot @ np.array([sx * 0.5, sy * 0.3])
+                for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    np.testing.assert_allclose(box.vertices, expected, atol=1e-15)
+    assert box.height == 4.0
+    # The clockwise triangle is stored counter-clockwise, first vertex kept.
+    cw = TRIANGLE["vertices"][::-1]
+    assert triangle.vertices == tuple(map(tuple, [cw[0], cw[2], cw[1]]))
+    x, y = np.array(triangle.vertices).T
+    assert float(x @ np.roll(y, -1) - y @ np.roll(x, -1)) > 0
+    # Round trip (written as polygons after the discs).
+    text = scenario_to_toml(s)
+    assert text.count('type = "polygon"') == 2
+    again = parse_scenario(tomllib.loads(text), source=s.source)
+    assert again == s
+
+
+def test_disc_scenarios_are_written_as_before() -> None:
+    """Explicit type = "disc" is the default; the writer's disc blocks keep
+    their three keys (a sweep folder's fingerprint is this text)."""
+    paper = load_scenario()
+    text = scenario_to_toml(paper)
+    assert "type" not in text and paper.polygon_obstacles == ()
+    blocks = text.split("[[obstacles]]")[1:]
+    assert len(blocks) == 3
+    for block in blocks:
+        keys = [line.split(" = ")[0] for line in block.strip().splitlines()[:3]]
+        assert keys == ["center", "radius", "height"]
+    data = copy.deepcopy(BASE)
+    for entry in data["obstacles"]:
+        entry["type"] = "disc"
+    assert parse_scenario(data).obstacles == parse_scenario(BASE).obstacles
+
+
+def test_runners_refuse_polygon_obstacles(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from mjsim.cli import EXIT_INPUT, main
+    from mjsim.guidance import qp_params
+    from mjsim.kinematic import run_kinematic
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    path = write(tmp_path, with_obstacle(BOX))
+    s = load_scenario(path)
+    for run in (lambda: qp_params(s, with_safety=True), lambda: run_kinematic(s, duration=0.1),
+                lambda: run_physics(s, PhysicsOptions(duration=0.01))):
+        with pytest.raises(ScenarioError) as info:
+            run()
+        message = str(info.value)
+        assert message.startswith("obstacles: box and polygon obstacles are parsed but not "
+                                  "flown yet") and "\n" not in message
+    out = tmp_path / "out"
+    assert main(["kinematic", str(path), "--out", str(out), "--duration", "0.1"]) == EXIT_INPUT
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: obstacles: box and polygon")
+    assert not (out / "metrics.json").exists()
 
 
 def test_integers_are_numbers(tmp_path: Path) -> None:
