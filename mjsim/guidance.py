@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from controllers.cbf_qp import QpParams
-from mjsim.scenario import Scenario
+from mjsim.scenario import Scenario, require_disc_obstacles
 
 
 def qp_params(scenario: Scenario, with_safety: bool, *, sampled_data: bool = False,
@@ -22,6 +22,7 @@ def qp_params(scenario: Scenario, with_safety: bool, *, sampled_data: bool = Fal
         projection_allowance: The runner projects the ring back onto its
             edge lengths after each period (the kinematic runner does).
     """
+    require_disc_obstacles(scenario)  # until the QP has rows for box and polygon obstacles
     g = scenario.guidance
     margin = scenario.safety.obstacle_margin if with_safety else 0.0
     return QpParams(

@@ -9,17 +9,31 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from controllers.convex import (
+    ConvexObstacle,
+    PolygonError,
+    convex_polygon,
+    point_distances,
+    ring_distances,
+)
 from controllers.geometry import EDGES, is_convex_ring, signed_distance_to_polygon
 
-EDGE_TOLERANCE_M = 1e-6
-"""Largest allowed spread of the four initial edge lengths [m]."""
+EDGE_TOLERANCE_M = 1e-3
+"""Largest accepted spread of the four typed edge lengths [m]. Within it the
+positions are moved onto the nearest ring with equal edges
+(:func:`project_to_ring`) and the correction is reported in
+``Scenario.notes``; beyond it they are refused."""
+
+EDGE_EXACT_M = 1e-12
+"""Spread of the edge lengths [m] up to which positions are kept as given:
+rounding of exact input (a computed square has ~1e-16 m)."""
 
 COMPENSATION_MODES = ("none", "feedforward")
 
@@ -46,12 +60,58 @@ class Obstacle:
     height: float = 4.0
 
 
+OBSTACLE_TYPES = ("disc", "circle", "box", "polygon")
+"""``type`` of an ``[[obstacles]]`` entry; "circle" is another name for the
+default "disc"."""
+
+
+@dataclass(frozen=True)
+class PolygonObstacle:
+    """A vertical prism over a convex polygon; a box is stored as its corners.
+
+    Parsed and validated, but not yet flown: every runner refuses a scenario
+    that has one (:func:`require_disc_obstacles`) until the QP has rows for
+    them (``controllers/convex.py`` has the geometry).
+
+    Attributes:
+        vertices: K >= 3 corners, counter-clockwise, (x, y) [m]; strictly
+            convex (no three consecutive corners collinear).
+        height: Prism height for the 3-D model [m].
+    """
+
+    vertices: tuple[tuple[float, float], ...]
+    height: float = 4.0
+
+    @property
+    def convex(self) -> ConvexObstacle:
+        """The footprint as a :class:`~controllers.convex.ConvexObstacle` (radius 0)."""
+        return ConvexObstacle(self.vertices)
+
+
+def box_vertices(center: tuple[float, float], size: tuple[float, float],
+                 yaw: float) -> tuple[tuple[float, float], ...]:
+    """Corners of a box of full side lengths size = (l_x, l_y) [m] about
+    ``center`` [m], turned by ``yaw`` [rad]: counter-clockwise from the
+    corner at (-l_x/2, -l_y/2) in the box frame."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    cx, cy = center
+    corners = []
+    for u, v in ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5)):
+        x, y = u * size[0], v * size[1]
+        corners.append((cx + c * x - s * y, cy + s * x + c * y))
+    return tuple(corners)
+
+
 @dataclass(frozen=True)
 class Formation:
     """Initial ring of UAVs 1..4 (ring order) and flight altitude.
 
+    A file gives either ``positions`` or a square (:func:`square_positions`):
+    ``center``, ``heading`` and ``edge_length``; both are stored as positions.
+
     Attributes:
-        positions: Initial hardpoint positions, 4 x (x, y) [m].
+        positions: Initial hardpoint positions, 4 x (x, y) [m], with equal
+            edges (typed ones are moved onto the nearest such ring).
         altitude: Hardpoint height above the floor [m].
     """
 
@@ -65,7 +125,7 @@ class Formation:
 
     @property
     def edge_length(self) -> float:
-        """d: mean of the four initial edge lengths [m] (they agree to 1e-6)."""
+        """d: mean of the four initial edge lengths [m] (they agree to 1e-12)."""
         p = self.array
         return float(np.mean(np.linalg.norm(p[EDGES[:, 0]] - p[EDGES[:, 1]], axis=1)))
 
@@ -219,6 +279,12 @@ class Scenario:
     flight: Flight = field(default_factory=Flight)
     sim: Sim = field(default_factory=Sim)
     source: str = "<memory>"
+    polygon_obstacles: tuple[PolygonObstacle, ...] = ()
+    """Box and polygon obstacles (``type = "box"`` or ``"polygon"``); discs
+    stay in ``obstacles``. Runners refuse them for now."""
+    notes: tuple[str, ...] = field(default=(), compare=False)
+    """One-line notes of corrections made while loading (e.g. typed positions
+    moved onto the exact ring), for the CLI to print; not part of equality."""
 
     @property
     def edge_length(self) -> float:
@@ -254,7 +320,10 @@ class Scenario:
             if not isinstance(table, dict):
                 raise ScenarioError(f"{dotted}: cannot override inside {section!r}")
             table[key or section] = _as_toml_value(value)
-        return parse_scenario(raw, source=self.source)
+        parsed = parse_scenario(raw, source=self.source)
+        # Notes on the formation as loaded go stale once it is overridden.
+        kept = () if any(k.partition(".")[0] == "formation" for k in changes) else self.notes
+        return replace(parsed, notes=kept + parsed.notes)
 
 
 def _as_toml_value(value: Any) -> Any:
@@ -286,6 +355,9 @@ def scenario_to_toml(s: Scenario) -> str:
     for obstacle in s.obstacles:
         lines += ["", "[[obstacles]]", f"center = {value(obstacle.center)}",
                   f"radius = {value(obstacle.radius)}", f"height = {value(obstacle.height)}"]
+    for polygon in s.polygon_obstacles:  # after the discs, boxes as their corners
+        lines += ["", "[[obstacles]]", 'type = "polygon"', f"vertices = {value(polygon.vertices)}",
+                  f"height = {value(polygon.height)}"]
     for section in ("guidance", "safety", "payload", "flight", "sim"):
         table = getattr(s, section)
         lines += ["", f"[{section}]"]
@@ -321,7 +393,7 @@ def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
     name = top.string("name", default=Path(source).stem if source != "<memory>" else "scenario")
 
     formation = top.table("formation", required=True)
-    positions = formation.points("positions", count=4)
+    positions, notes = _formation_positions(formation)
     form = Formation(positions=positions, altitude=formation.number("altitude", Formation.altitude))
     formation.finish()
 
@@ -332,16 +404,16 @@ def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
     )
     target.finish()
 
-    obstacles = []
+    obstacles, polygons, disc_keys, polygon_keys = [], [], [], []
     for index, entry in enumerate(top.array_of_tables("obstacles")):
-        obstacles.append(
-            Obstacle(
-                center=entry.point("center"),
-                radius=entry.number("radius"),
-                height=entry.number("height", Obstacle.height),
-            )
-        )
+        obstacle = _obstacle(entry)
         entry.finish()
+        if isinstance(obstacle, Obstacle):
+            obstacles.append(obstacle)
+            disc_keys.append(entry.prefix)
+        else:
+            polygons.append(obstacle)
+            polygon_keys.append(entry.prefix)
 
     sections = {}
     for key, cls in (("guidance", Guidance), ("safety", Safety), ("payload", Payload),
@@ -352,9 +424,176 @@ def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
     top.finish()
 
     scenario = Scenario(name=name, formation=form, target=tgt, obstacles=tuple(obstacles),
-                        source=source, **sections)
-    validate(scenario)
+                        polygon_obstacles=tuple(polygons), source=source, notes=notes,
+                        **sections)
+    validate(scenario, obstacle_keys=tuple(disc_keys + polygon_keys))
     return scenario
+
+
+def _obstacle(entry: _Table) -> Obstacle | PolygonObstacle:
+    """One ``[[obstacles]]`` table: a disc (default), a box or a polygon."""
+    kind = entry.string("type", "disc")
+    _check(kind in OBSTACLE_TYPES, entry.key("type"),
+           f"must be one of {', '.join(OBSTACLE_TYPES)}", kind)
+    if kind in ("disc", "circle"):
+        return Obstacle(center=entry.point("center"), radius=entry.number("radius"),
+                        height=entry.number("height", Obstacle.height))
+    if kind == "box":
+        center = entry.point("center")
+        size = entry.point("size")
+        for axis, length in zip("xy", size):
+            _check(length > 0, entry.key("size"), f"l_{axis} must be positive", list(size))
+        vertices = box_vertices(center, size, entry.number("yaw", 0.0))
+    else:
+        vertices = entry.vertices("vertices")
+        try:
+            vertices = convex_polygon(vertices).vertices
+        except PolygonError as err:
+            raise ScenarioError(f"{entry.key('vertices')}: {err} (got "
+                                f"{[list(v) for v in vertices]})") from None
+    return PolygonObstacle(vertices=vertices, height=entry.number("height", PolygonObstacle.height))
+
+
+def _check_obstacle(key: str, obstacle: Obstacle | PolygonObstacle, ring: np.ndarray,
+                    target: tuple[float, float]) -> None:
+    """Size, height, start clear of it, target outside it."""
+    _check(obstacle.height > 0, f"{key}.height", "must be positive", obstacle.height)
+    if isinstance(obstacle, Obstacle):
+        _check(obstacle.radius > 0, f"{key}.radius", "must be positive", obstacle.radius)
+        clearance = signed_distance_to_polygon(ring, np.array(obstacle.center)) - obstacle.radius
+        where, value = f"center {list(obstacle.center)}, radius {obstacle.radius}", obstacle.center
+        gap = math.dist(obstacle.center, target) - obstacle.radius
+    else:
+        convex = obstacle.convex
+        clearance = float(ring_distances(ring[None], convex)[0])
+        where = f"vertices {[list(v) for v in obstacle.vertices]}"
+        value = obstacle.vertices
+        gap = float(point_distances(np.array(target), convex))
+    _check(clearance > 0, key, f"start not in the safe set: the payload polygon is "
+           f"{clearance:.6g} m from the obstacle ({where})", value)
+    _check(gap > 0, key, f"target.position {list(target)} lies inside this obstacle", value)
+
+
+def require_disc_obstacles(s: Scenario) -> None:
+    """Refuse box and polygon obstacles, which the QP has no rows for yet.
+
+    The one check for every runner: ``mjsim.guidance.qp_params``, through
+    which each runner builds its QP, calls it.
+    """
+    if s.polygon_obstacles:
+        raise ScenarioError(
+            f"obstacles: box and polygon obstacles are parsed but not flown yet (the QP has "
+            f"rows for discs only); this scenario has {len(s.polygon_obstacles)} "
+            f"(got {[list(map(list, p.vertices)) for p in s.polygon_obstacles]})")
+
+
+SQUARE_KEYS = ("center", "heading", "edge_length")
+"""The square form of ``[formation]``, the alternative to ``positions``."""
+
+
+def square_positions(center: tuple[float, float], heading: float,
+                     edge_length: float) -> tuple[tuple[float, float], ...]:
+    """UAVs 1..4 on a square of side ``edge_length`` [m] about ``center`` [m].
+
+    With forward f = (cos heading, sin heading) and left l = f turned by
+    +90 deg, UAV 1 is rear-left, 2 rear-right, 3 front-right, 4 front-left:
+    p = center + d/2 (-f + l, -f - l, f - l, f + l), counter-clockwise, the
+    1-3 diagonal from rear-left to front-right. Heading 0 [rad] faces +x and
+    gives the paper's order: center (2, 4) and d = 2 are Section IV's
+    (1, 5), (1, 3), (3, 3), (3, 5).
+    """
+    half = edge_length / 2
+    fx, fy = math.cos(heading) * half, math.sin(heading) * half
+    lx, ly = -fy, fx
+    cx, cy = center
+    return ((cx - fx + lx, cy - fy + ly), (cx - fx - lx, cy - fy - ly),
+            (cx + fx - lx, cy + fy - ly), (cx + fx + lx, cy + fy + ly))
+
+
+def _formation_positions(table: _Table) -> tuple[tuple[tuple[float, float], ...], tuple[str, ...]]:
+    """Positions from ``[formation]`` (either form), moved onto the exact ring,
+    and the notes of any correction."""
+    square = [k for k in SQUARE_KEYS if k in table.raw]
+    if "positions" in table.raw and square:
+        raise ScenarioError(f"formation: give either positions or the square "
+                            f"({', '.join(SQUARE_KEYS)}), not both "
+                            f"(got positions and {', '.join(square)})")
+    if not square:
+        if "positions" not in table.raw:
+            raise ScenarioError("formation.positions: missing required key (or give the "
+                                "square: formation.center, formation.edge_length, "
+                                "formation.heading)")
+        typed = table.points("positions", count=4)
+        return _exact_ring(typed, "formation.positions")
+    center = table.point("center")
+    edge_length = table.number("edge_length")
+    heading = table.number("heading", 0.0)
+    _check(edge_length > 0, "formation.edge_length", "must be positive", edge_length)
+    return square_positions(center, heading, edge_length), ()
+
+
+def project_to_ring(p: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, float]:
+    """The ring with four equal edges nearest to p (4, 2) in least squares [m].
+
+    Minimises sum_k |q_k - p_k|^2 over q and d subject to |q_i - q_j| = d
+    on the ring edges: each step solves that problem with the constraints
+    linearised at the current q (a 5 x 5 KKT system in the multipliers,
+    whose sum is 0 because d is free); at its fixed point q - p lies in the
+    span of the constraint gradients, the first-order condition of the
+    nearest ring. Converges in 2-3 steps for spreads up to EDGE_TOLERANCE_M.
+
+    Returns:
+        (q, d): q (4, 2) [m] and the common edge length [m].
+    """
+    p = np.asarray(p, dtype=float)
+    q = p.copy()
+    d = float(np.mean(np.linalg.norm(p[EDGES[:, 0]] - p[EDGES[:, 1]], axis=1)))
+    for _ in range(iterations):
+        diff = q[EDGES[:, 0]] - q[EDGES[:, 1]]
+        lengths = np.linalg.norm(diff, axis=1)
+        unit = diff / lengths[:, None]
+        jac = np.zeros((4, 8))  # d|q_i - q_j| / dq
+        for row, (i, j) in enumerate(EDGES):
+            jac[row, 2 * i:2 * i + 2] = unit[row]
+            jac[row, 2 * j:2 * j + 2] = -unit[row]
+        # q_new = p + J^T lam, d_new = d + delta with
+        # J (q_new - q) - delta = -(lengths - d) and sum(lam) = 0.
+        rhs = jac @ (q - p).ravel() - (lengths - d)
+        kkt = np.zeros((5, 5))
+        kkt[:4, :4] = jac @ jac.T
+        kkt[:4, 4] = -1.0
+        kkt[4, :4] = 1.0
+        sol = np.linalg.solve(kkt, np.append(rhs, 0.0))
+        q_new = p + (jac.T @ sol[:4]).reshape(4, 2)
+        d += float(sol[4])
+        step = float(np.abs(q_new - q).max())
+        q = q_new
+        if step <= 1e-15 * max(1.0, float(np.abs(p).max())):
+            break
+    return q, d
+
+
+def _exact_ring(typed: tuple[tuple[float, float], ...], key: str
+                ) -> tuple[tuple[tuple[float, float], ...], tuple[str, ...]]:
+    """Typed positions, checked, and moved onto the exact ring when their edges
+    differ by more than EDGE_EXACT_M (up to EDGE_TOLERANCE_M)."""
+    p = np.array(typed, dtype=float)
+    edges = np.linalg.norm(p[EDGES[:, 0]] - p[EDGES[:, 1]], axis=1)
+    _check(float(edges.min()) > 0, key, "UAV positions must be distinct", typed)
+    _check(is_convex_ring(p), key,
+           "must be a convex ring in ring order (edges 1-2, 2-3, 3-4, 4-1 without crossing)",
+           typed)
+    spread = float(edges.max() - edges.min())
+    _check(spread <= EDGE_TOLERANCE_M, key,
+           f"edge lengths must agree within {EDGE_TOLERANCE_M:g} m, "
+           f"they are {np.round(edges, 9).tolist()}", typed)
+    if spread <= EDGE_EXACT_M:
+        return typed, ()
+    q, d = project_to_ring(p)
+    moved = float(np.linalg.norm(q - p, axis=1).max())
+    note = (f"{key}: edge lengths differed by {spread:.3g} m; moved onto the nearest ring "
+            f"with equal edges d = {d:.9g} m (largest correction {moved:.3g} m)")
+    return tuple((float(x), float(y)) for x, y in q), (note,)
 
 
 class _Table:
@@ -397,6 +636,14 @@ class _Table:
         if not isinstance(value, list) or len(value) != count:
             raise ScenarioError(f"{self.key(name)}: expected {count} [x, y] points, got {value!r}")
         return tuple(_as_point(p, f"{self.key(name)}[{i}]") for i, p in enumerate(value))
+
+    def vertices(self, name: str) -> list[tuple[float, float]]:
+        """A list of at least 3 [x, y] points (convexity is checked by the caller)."""
+        value = self._get(name, None, required=True)
+        if not isinstance(value, list) or len(value) < 3:
+            raise ScenarioError(f"{self.key(name)}: expected a list of >= 3 [x, y] vertices, "
+                                f"got {value!r}")
+        return [_as_point(p, f"{self.key(name)}[{i}]") for i, p in enumerate(value)]
 
     def table(self, name: str, required: bool = False) -> _Table:
         value = self._get(name, {}, required=required)
@@ -451,8 +698,14 @@ def _check(condition: bool, key: str, message: str, value: Any) -> None:
         raise ScenarioError(f"{key}: {message} (got {value!r})")
 
 
-def validate(s: Scenario) -> None:
-    """Raise :class:`ScenarioError` for the first inconsistency found."""
+def validate(s: Scenario, obstacle_keys: tuple[str, ...] | None = None) -> None:
+    """Raise :class:`ScenarioError` for the first inconsistency found.
+
+    Args:
+        obstacle_keys: The key of each of ``s.obstacles + s.polygon_obstacles``
+            in the file (a file may mix the types); default: that order,
+            as :func:`scenario_to_toml` writes them.
+    """
     _check(bool(s.name.strip()), "name", "must not be empty", s.name)
     for index, point in enumerate(s.formation.positions + (s.target.position,)):
         for value in point:
@@ -466,9 +719,9 @@ def validate(s: Scenario) -> None:
     _check(is_convex_ring(p), "formation.positions",
            "must be a convex ring in ring order (edges 1-2, 2-3, 3-4, 4-1 without crossing)",
            s.formation.positions)
-    _check(float(edges.max() - edges.min()) <= EDGE_TOLERANCE_M, "formation.positions",
-           f"edge lengths must agree within {EDGE_TOLERANCE_M:g} m, "
-           f"they are {np.round(edges, 9).tolist()}", s.formation.positions)
+    _check(float(edges.max() - edges.min()) <= EDGE_EXACT_M, "formation.positions",
+           f"edge lengths must agree within {EDGE_EXACT_M:g} m, "
+           f"they are {np.round(edges, 15).tolist()}", s.formation.positions)
     d = s.edge_length
 
     g = s.guidance
@@ -488,18 +741,15 @@ def validate(s: Scenario) -> None:
 
     _check(s.target.standoff_radius > 0, "target.standoff_radius", "must be positive",
            s.target.standoff_radius)
-    for index, obstacle in enumerate(s.obstacles):
-        key = f"obstacles[{index}]"
-        _check(obstacle.radius > 0, f"{key}.radius", "must be positive", obstacle.radius)
-        _check(obstacle.height > 0, f"{key}.height", "must be positive", obstacle.height)
-        clearance = signed_distance_to_polygon(p, np.array(obstacle.center)) - obstacle.radius
-        _check(clearance > 0, f"{key}",
-               f"start not in the safe set: the payload polygon is {clearance:.6g} m from "
-               f"the obstacle (center {list(obstacle.center)}, radius {obstacle.radius})",
-               obstacle.center)
-        gap = math.dist(obstacle.center, s.target.position) - obstacle.radius
-        _check(gap > 0, f"{key}", f"target.position {list(s.target.position)} lies inside "
-               "this obstacle", obstacle.center)
+    every = s.obstacles + s.polygon_obstacles
+    keys = obstacle_keys or tuple(f"obstacles[{i}]" for i in range(len(every)))
+    for key, obstacle in zip(keys, every):
+        if isinstance(obstacle, PolygonObstacle):
+            try:
+                ConvexObstacle(obstacle.vertices)
+            except PolygonError as err:
+                raise ScenarioError(f"{key}.vertices: {err}") from None
+        _check_obstacle(key, obstacle, p, s.target.position)
 
     sf = s.safety
     _check(sf.obstacle_margin >= 0, "safety.obstacle_margin", "must be >= 0", sf.obstacle_margin)
