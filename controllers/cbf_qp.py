@@ -444,7 +444,7 @@ class CbfQp:
             # The weights sum to 1, so |A_r|_1 = |nx| + |ny|.
             bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
             if zoh is not None:  # sampled-data bound (module sampled_data)
-                sampled = (h - zoh.rotation_margin(dist) - e_p) / period
+                sampled = (max(h, 0.0) - zoh.rotation_margin(dist) - e_p) / period
                 relaxed.append(min(bound, max(sampled, 0.0)))
                 bound = min(bound, sampled)
             upper.append(bound)
@@ -461,7 +461,7 @@ class CbfQp:
                     self._vehicle_h[k + 4 * m_index] = h
                     bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
                     if zoh is not None:  # exact between samples: |p + t u - o| is convex in t
-                        sampled = (h - e_p) / period
+                        sampled = (max(h, 0.0) - e_p) / period
                         relaxed.append(min(bound, max(sampled, 0.0)))
                         bound = min(bound, sampled)
                     upper.append(bound)

@@ -33,7 +33,10 @@ the sampled-data row
     -<n, u_lambda*> <= (h - c(r)) / T,   c(r) = T^2 [Omega^2 (r + T V) / 2 + Omega V] + e_p,
 
 keeps h >= 0 at the next sample and on the whole segment, for every input
-that satisfies the row. e_p is the projection allowance: the kinematic
+that satisfies the row. A state already inside the barrier (h < 0: a
+physics plant that lagged its reference) gets the row with max(h, 0) in
+place of h, i.e. h(t) >= h on the segment: never deeper, at the price of
+c / T of outward speed. e_p is the projection allowance: the kinematic
 runner puts the ring back on the edge-length manifold after each step
 (:func:`controllers.geometry.project_edges`), which moves a vertex by at
 most e_p (:func:`projection_allowance`); moving every vertex by at most e_p
