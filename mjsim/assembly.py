@@ -1,8 +1,9 @@
 """Scenario -> MuJoCo plant: four quadrotors, the boom ring, the diagonal tendon, obstacles.
 
 The scene is composed with ``dm_control.mjcf`` from ``models/quadrotor/quadrotor.xml``
-(one copy per UAV, name prefixes ``uav1/`` .. ``uav4/``) and compiled to a plain
-:class:`mujoco.MjModel`, so runners can call ``mujoco.mj_step`` directly.
+(shipped as :data:`mjsim.models.QUADROTOR`; one copy per UAV, name prefixes ``uav1/`` ..
+``uav4/``) and compiled to a plain :class:`mujoco.MjModel`, so runners can call
+``mujoco.mj_step`` directly.
 
 Topology (UAVs 1..4 in ring order, zero-based index k = 0..3 below):
 
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -32,10 +34,8 @@ from dm_control import mjcf
 
 from controllers.geometry import EDGES
 from controllers.vehicle import GRAVITY, QuadrotorParams
+from mjsim.models import QUADROTOR, model_file
 from mjsim.scenario import Scenario
-
-QUADROTOR_XML = Path(__file__).resolve().parents[1] / "models" / "quadrotor" / "quadrotor.xml"
-"""The single-vehicle MJCF (Menagerie style)."""
 
 N_UAVS = 4
 ROTORS_PER_UAV = 4
@@ -248,7 +248,7 @@ def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.R
     d = scenario.edge_length
     hardpoints, tips = [], []
     for k in range(N_UAVS):
-        vehicle = mjcf.from_path(str(QUADROTOR_XML))
+        vehicle = _vehicle_mjcf()
         vehicle.model = uav_prefix(k)[:-1]
         vehicle.worldbody.body["quadrotor"].freejoint.remove()
         for key in list(vehicle.keyframe.key):
@@ -285,6 +285,12 @@ def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.R
     root.keyframe.add("key", name="hover",
                       ctrl=[hover_thrust(airframe_mass, mass)] * (N_UAVS * ROTORS_PER_UAV))
     return root
+
+
+def _vehicle_mjcf() -> mjcf.RootElement:
+    """A fresh, editable copy of the single-vehicle MJCF (Menagerie style)."""
+    with resources.as_file(model_file(QUADROTOR)) as path:  # mjcf resolves files from a path
+        return mjcf.from_path(str(path))
 
 
 def hover_thrust(vehicle_mass: float, payload_mass: float) -> float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -28,9 +29,9 @@ from mjsim.assembly import (
     loop_closure_errors,
     read_vehicle_params,
 )
+from mjsim.models import QUADROTOR, QUADROTOR_SCENE, model_file
 from mjsim.scenario import Scenario, load_scenario
 
-MODEL_DIR = assembly.QUADROTOR_XML.parent
 PARAMS = QuadrotorParams()
 HEAVIEST_PAYLOAD = 4.0  # [kg] total, 1.0 kg per vehicle: the top of the payload sweep
 
@@ -50,6 +51,12 @@ def paper() -> Scenario:
 @pytest.fixture(scope="module")
 def paper_model(paper: Scenario) -> tuple[mujoco.MjModel, SceneIds]:
     return compile_scene(paper)
+
+
+def shipped_model(name: str) -> mujoco.MjModel:
+    """Compile a model file as the installed package ships it (mjsim.models)."""
+    with resources.as_file(model_file(name)) as path:
+        return mujoco.MjModel.from_xml_path(str(path))
 
 
 def assert_no_warnings(data: mujoco.MjData) -> None:
@@ -126,9 +133,9 @@ def sheared_scenario(paper: Scenario, d24: float) -> Scenario:
 # ---------------------------------------------------------------- compile and step
 
 
-@pytest.mark.parametrize("file_name", ["quadrotor.xml", "scene.xml"])
+@pytest.mark.parametrize("file_name", [QUADROTOR, QUADROTOR_SCENE])
 def test_standalone_models_step_without_warnings(file_name: str) -> None:
-    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / file_name))
+    model = shipped_model(file_name)
     data = mujoco.MjData(model)
     # Zero thrust: free fall (quadrotor.xml) or a crash onto the floor (scene.xml).
     while data.time < 2.0:
@@ -212,7 +219,7 @@ def test_boom_inertia_is_a_thin_walled_tube(paper: Scenario) -> None:
 
 
 def test_hover_keyframe_holds_single_quadrotor() -> None:
-    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / "scene.xml"))
+    model = shipped_model(QUADROTOR_SCENE)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
     np.testing.assert_allclose(data.ctrl, PARAMS.mass * GRAVITY / 4, rtol=EXACT)
@@ -225,7 +232,7 @@ def test_hover_keyframe_holds_single_quadrotor() -> None:
 
 
 def test_yaw_sign_and_angular_acceleration() -> None:
-    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / "scene.xml"))
+    model = shipped_model(QUADROTOR_SCENE)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
     spin = np.array(PARAMS.spin_directions)
