@@ -72,14 +72,19 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import numpy as np
 
 from controllers.mixer import Mixer, MixerOutput
 from controllers.vehicle import GRAVITY, QuadrotorParams
 
-COMPENSATION_MODES = ("none", "feedforward")
+Compensation = Literal["none", "feedforward"]
+"""Payload compensation of the flight law (see "Payload compensation" above)."""
+
+COMPENSATION_MODES: tuple[Compensation, ...] = get_args(Compensation)
+"""The valid ``FlightGains.compensation`` values; the scenario's
+``flight.compensation`` and the sweep's modes are checked against these."""
 
 MIN_LIFT_FRACTION = 0.1
 """Floor of the vertical thrust command as a fraction of m_ff g [-]. It keeps
@@ -102,7 +107,7 @@ class FlightGains:
             ignores it (module docstring).
     """
 
-    compensation: Literal["none", "feedforward"]
+    compensation: Compensation
     velocity_gain: float
     altitude_kp: float
     altitude_kd: float

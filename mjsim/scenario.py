@@ -16,12 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from controllers.flight import COMPENSATION_MODES
 from controllers.geometry import EDGES, is_convex_ring, signed_distance_to_polygon
 
 EDGE_TOLERANCE_M = 1e-6
 """Largest allowed spread of the four initial edge lengths [m]."""
-
-COMPENSATION_MODES = ("none", "feedforward")
 
 
 class ScenarioError(ValueError):
