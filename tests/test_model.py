@@ -479,9 +479,21 @@ def test_readback_matches_nominal(paper_model) -> None:
             assert getattr(vehicle, name) == pytest.approx(getattr(PARAMS, name), rel=EXACT)
         assert vehicle.spin_directions == PARAMS.spin_directions
         np.testing.assert_allclose(vehicle.inertia, PARAMS.inertia, rtol=EXACT)
-    # The paper's gap admits ~0.15 m of polygon margin (PHYSICS_NOTES item 8):
-    # footprint + boom radius must leave some of it for tracking error.
-    assert PARAMS.footprint_radius + assembly.BOOM_RADIUS <= 0.15 - 0.01
+
+
+def test_vehicle_fits_the_gap_between_o2_and_o3(paper: Scenario) -> None:
+    # The payload squeezes between O2 and O3 (Section IV). The rhombus is narrowest
+    # at |p_13| = delta_max (eq. (7)), where its other diagonal is
+    # sqrt(4 d^2 - delta_max^2) (d13^2 + d24^2 = 4 d^2): 1.01 m against a 1.415 m gap.
+    # A margin on both radii narrows the gap by twice itself, so any polygon margin
+    # must stay below half the difference (0.20 m; kinematic runs: 0.19 m passes,
+    # 0.20 m deadlocks). The footprint plus the boom radius is such a margin and must
+    # leave at least 1 cm of it for tracking error.
+    o2, o3 = paper.obstacles[1], paper.obstacles[2]
+    gap = math.dist(o2.center, o3.center) - o2.radius - o3.radius
+    d, delta_max = paper.edge_length, paper.guidance.delta_max
+    margin_limit = (gap - math.sqrt(4 * d * d - delta_max**2)) / 2
+    assert PARAMS.footprint_radius + assembly.BOOM_RADIUS <= margin_limit - 0.01
 
 
 @pytest.mark.parametrize("field, value", [
