@@ -1,8 +1,9 @@
 """The eq. (19) QP against independent maths: finite differences, a second solver, Theorem 4.
 
 Every barrier and Lyapunov function is written out below from the paper
-(eqs. (6), (8)-(10), (17)) with the reading notes' mean-centroid fix, and
-differentiated numerically along p_dot = u; the rows' u-parts must match.
+(eqs. (6), (8)-(10), (17)), with the centroid as the mean p_c = (1/4) sum_k p_k
+(Theorem 2 prints the sum but calls it the centroid; likewise u_c in eq. (9)),
+and differentiated numerically along p_dot = u; the rows' u-parts must match.
 """
 
 from __future__ import annotations
