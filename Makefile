@@ -1,11 +1,12 @@
-# Two entry points, each with its own virtual environment:
-#   make demo   set up, then fly the paper scenario with physics and write video + figures to out/paper
-#   make test   set up with the test extras, then run the test suite
+# Entry points, each with its own virtual environment:
+#   make demo          set up, then fly the paper scenario with physics and write video + figures to out/paper
+#   make test          set up with the test extras, then run the test suite
+#   make wheel-check   build a wheel, install it in a fresh venv, fly it outside the repo
 PYTHON ?= python3
 DEMO_VENV := .venv-demo
 TEST_VENV := .venv-test
 
-.PHONY: demo test clean
+.PHONY: demo test wheel-check clean
 
 $(DEMO_VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(DEMO_VENV)
@@ -23,6 +24,9 @@ demo: $(DEMO_VENV)/.installed
 
 test: $(TEST_VENV)/.installed
 	$(TEST_VENV)/bin/python -m pytest -q
+
+wheel-check:
+	PYTHON=$(PYTHON) bash .ci/wheel_check
 
 clean:
 	rm -rf $(DEMO_VENV) $(TEST_VENV) out
