@@ -23,6 +23,7 @@ from controllers.convex import (
     point_distances,
     ring_distances,
 )
+from controllers.flight import COMPENSATION_MODES
 from controllers.geometry import EDGES, is_convex_ring, signed_distance_to_polygon
 
 EDGE_TOLERANCE_M = 1e-3
@@ -34,8 +35,6 @@ positions are moved onto the nearest ring with equal edges
 EDGE_EXACT_M = 1e-12
 """Spread of the edge lengths [m] up to which positions are kept as given:
 rounding of exact input (a computed square has ~1e-16 m)."""
-
-COMPENSATION_MODES = ("none", "feedforward")
 
 
 class ScenarioError(ValueError):

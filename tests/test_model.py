@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -28,9 +29,9 @@ from mjsim.assembly import (
     loop_closure_errors,
     read_vehicle_params,
 )
+from mjsim.models import QUADROTOR, QUADROTOR_SCENE, model_file
 from mjsim.scenario import Scenario, load_scenario
 
-MODEL_DIR = assembly.QUADROTOR_XML.parent
 PARAMS = QuadrotorParams()
 HEAVIEST_PAYLOAD = 4.0  # [kg] total, 1.0 kg per vehicle: the top of the payload sweep
 
@@ -50,6 +51,12 @@ def paper() -> Scenario:
 @pytest.fixture(scope="module")
 def paper_model(paper: Scenario) -> tuple[mujoco.MjModel, SceneIds]:
     return compile_scene(paper)
+
+
+def shipped_model(name: str) -> mujoco.MjModel:
+    """Compile a model file as the installed package ships it (mjsim.models)."""
+    with resources.as_file(model_file(name)) as path:
+        return mujoco.MjModel.from_xml_path(str(path))
 
 
 def assert_no_warnings(data: mujoco.MjData) -> None:
@@ -126,9 +133,9 @@ def sheared_scenario(paper: Scenario, d24: float) -> Scenario:
 # ---------------------------------------------------------------- compile and step
 
 
-@pytest.mark.parametrize("file_name", ["quadrotor.xml", "scene.xml"])
+@pytest.mark.parametrize("file_name", [QUADROTOR, QUADROTOR_SCENE])
 def test_standalone_models_step_without_warnings(file_name: str) -> None:
-    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / file_name))
+    model = shipped_model(file_name)
     data = mujoco.MjData(model)
     # Zero thrust: free fall (quadrotor.xml) or a crash onto the floor (scene.xml).
     while data.time < 2.0:
@@ -212,7 +219,7 @@ def test_boom_inertia_is_a_thin_walled_tube(paper: Scenario) -> None:
 
 
 def test_hover_keyframe_holds_single_quadrotor() -> None:
-    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / "scene.xml"))
+    model = shipped_model(QUADROTOR_SCENE)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
     np.testing.assert_allclose(data.ctrl, PARAMS.mass * GRAVITY / 4, rtol=EXACT)
@@ -225,7 +232,7 @@ def test_hover_keyframe_holds_single_quadrotor() -> None:
 
 
 def test_yaw_sign_and_angular_acceleration() -> None:
-    model = mujoco.MjModel.from_xml_path(str(MODEL_DIR / "scene.xml"))
+    model = shipped_model(QUADROTOR_SCENE)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("hover").id)
     spin = np.array(PARAMS.spin_directions)
@@ -472,9 +479,21 @@ def test_readback_matches_nominal(paper_model) -> None:
             assert getattr(vehicle, name) == pytest.approx(getattr(PARAMS, name), rel=EXACT)
         assert vehicle.spin_directions == PARAMS.spin_directions
         np.testing.assert_allclose(vehicle.inertia, PARAMS.inertia, rtol=EXACT)
-    # The paper's gap admits ~0.15 m of polygon margin (PHYSICS_NOTES item 8):
-    # footprint + boom radius must leave some of it for tracking error.
-    assert PARAMS.footprint_radius + assembly.BOOM_RADIUS <= 0.15 - 0.01
+
+
+def test_vehicle_fits_the_gap_between_o2_and_o3(paper: Scenario) -> None:
+    # The payload squeezes between O2 and O3 (Section IV). The rhombus is narrowest
+    # at |p_13| = delta_max (eq. (7)), where its other diagonal is
+    # sqrt(4 d^2 - delta_max^2) (d13^2 + d24^2 = 4 d^2): 1.01 m against a 1.415 m gap.
+    # A margin on both radii narrows the gap by twice itself, so any polygon margin
+    # must stay below half the difference (0.20 m; kinematic runs: 0.19 m passes,
+    # 0.20 m deadlocks). The footprint plus the boom radius is such a margin and must
+    # leave at least 1 cm of it for tracking error.
+    o2, o3 = paper.obstacles[1], paper.obstacles[2]
+    gap = math.dist(o2.center, o3.center) - o2.radius - o3.radius
+    d, delta_max = paper.edge_length, paper.guidance.delta_max
+    margin_limit = (gap - math.sqrt(4 * d * d - delta_max**2)) / 2
+    assert PARAMS.footprint_radius + assembly.BOOM_RADIUS <= margin_limit - 0.01
 
 
 @pytest.mark.parametrize("field, value", [
