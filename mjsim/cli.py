@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from controllers.flight import COMPENSATION_MODES
 from mjsim.runlog import ensure_writable_dir
 
 EXIT_OK, EXIT_INPUT, EXIT_UNSAFE, EXIT_STUCK, EXIT_UNSTABLE = 0, 2, 3, 4, 5
@@ -200,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive_float, help="simulated time [s]")
     p.add_argument("--payload-mass", type=_non_negative_float,
                    help="total payload mass [kg] (0: as light as MuJoCo allows)")
-    p.add_argument("--compensation", choices=("none", "feedforward"),
+    p.add_argument("--compensation", choices=COMPENSATION_MODES,
                    help="payload compensation of the flight controller")
     p.add_argument("--paper-exact", action="store_true",
                    help="no safety margins: eq. (19) exactly as printed")
