@@ -331,10 +331,12 @@ def run_batch(folder: BatchFolder, tasks: Sequence[RunTask], *, settings_toml: s
 # ---------------------------------------------------------------- command line
 
 
-def add_batch_arguments(parser: argparse.ArgumentParser, kind: str) -> None:
+def add_batch_arguments(parser: argparse.ArgumentParser, kind: str,
+                        default_duration: str = "the scenario's") -> None:
     """The options every batch command has: --duration, --workers, --scheduler,
     --force, --out (all parsed by :func:`batch_options`)."""
-    parser.add_argument("--duration", metavar="S", help="simulated time per run [s]")
+    parser.add_argument("--duration", metavar="S",
+                        help=f"simulated time per run [s] (default: {default_duration})")
     parser.add_argument("--workers", metavar="N",
                         help="local worker processes (default: all cores; 1: serial)")
     parser.add_argument("--scheduler", metavar="ADDRESS",

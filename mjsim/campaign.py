@@ -78,7 +78,7 @@ EXIT_OK, EXIT_RUNS_FAILED, EXIT_INPUT, EXIT_UNSAFE, EXIT_NOT_ARRIVED = 0, 1, 2, 
 FAILED = "failed"
 """The ``outcome`` column of a run that raised (it has no metrics)."""
 
-EXIT_HELP = ("exit status: 2 bad input (before any run); else 1 if any run failed or the "
+EXIT_HELP = ("2 bad input (before any run); else 1 if any run failed or the "
              "campaign was cut short; else 3 if any run is unsafe or unstable; else 4 if any "
              "run deadlocked or did not arrive; else 0. summary.md is always written.")
 
@@ -327,7 +327,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     from mjsim.generator import add_cli_arguments as add_generator_arguments
 
     parser.description = ("Fly a guidance law over many scenarios (generated, or a folder "
-                          "of TOMLs) in kinematic and/or physics mode. " + EXIT_HELP)
+                          "of TOMLs) in kinematic and/or physics mode. Exit status: "
+                          + EXIT_HELP)
     for flag, metavar, text in (
             ("--n", "N", "number of generated scenarios"),
             ("--seed", "S", "generator seed (default 0); --n 100 is a prefix of --n 200"),
@@ -339,7 +340,7 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="kinematic model, MuJoCo physics, or both (default)")
     parser.add_argument("--paper-exact", action="store_true",
                         help="eq. (19) exactly as printed, in both modes")
-    add_batch_arguments(parser, "campaign")
+    add_batch_arguments(parser, "campaign", f"{DEFAULT_DURATION_S:g}")
     add_generator_arguments(parser)
     parser.set_defaults(func=campaign_command)
 
