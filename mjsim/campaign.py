@@ -296,7 +296,10 @@ def generated_scenarios(args: argparse.Namespace, out: Path, duration: float
     options = options_from_args(args)
     n = _whole(args.n, "--n", minimum=1)
     seed = 0 if args.seed is None else _whole(args.seed, "--seed", minimum=0)
-    base = load_scenario(args.base).with_overrides(**{"sim.duration": duration})
+    try:
+        base = load_scenario(args.base).with_overrides(**{"sim.duration": duration})
+    except ScenarioError as err:
+        raise BatchInputError(f"--base: {err}") from None
     scenarios = generate_scenarios(base, options, n, seed)
     folder = Path(out) / "scenarios"
     entries = [CampaignScenario(s.name, folder / f"{s.name}.toml", s) for s in scenarios]

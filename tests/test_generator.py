@@ -182,6 +182,7 @@ def test_infeasible_options_are_reported(paper: Scenario) -> None:
     (["--n", "two"], "--n"),
     (["--n", "3", "--seed=-2"], "--seed"),
     (["--seed", "1"], "--n"),
+    (["--n", "2", "--base", "missing.toml"], "--base"),
 ])
 def test_cli_option_errors_exit_2_before_any_work(
         argv: list[str], option: str, tmp_path: Path,
