@@ -580,6 +580,13 @@ class CbfQp:
             x = self._certified(solution, retry_previous)
         return x, solution.status, iterations
 
+    def barrier_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """The obstacle and vehicle rows of the last assembled state as
+        (A (R, 8), upper (R,)): A vec(u) <= upper [m/s]; views into the row
+        buffers, valid until the next solve."""
+        rows = slice(self.row_obstacles.start, self.row_vehicles.stop)
+        return self._A[rows, :8], self._upper[rows]
+
     def _relax(self) -> bool:
         """Raise the sampled-data bounds of the barrier rows to 0 (u = 0
         feasible again); False when none was negative."""

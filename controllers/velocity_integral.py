@@ -61,7 +61,8 @@ class VelocityIntegral:
         """z, shape (N, 2) [m/s]."""
 
     def command(self, u: np.ndarray, u_held: np.ndarray | None,
-                velocity: np.ndarray | None) -> np.ndarray:
+                velocity: np.ndarray | None,
+                barriers: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Integrate one control period and return v_ref (N, 2) [m/s].
 
         Args:
@@ -69,6 +70,11 @@ class VelocityIntegral:
             u_held: The input applied over the period that just ended, (N, 2)
                 [m/s]; None on the first period (nothing to integrate yet).
             velocity: Measured horizontal velocity at its end, (N, 2) [m/s].
+            barriers: The QP's barrier rows at this state, (A (R, 2N), upper
+                (R,)), which u meets: A vec(u) <= upper. The integral is then
+                kept out of them as well (:meth:`_respect_barriers`): z is a
+                trim for forces the guidance does not model, and must not
+                carry the vehicles where the barrier rows forbid u to go.
         """
         if not self._step:
             return u
@@ -81,5 +87,43 @@ class VelocityIntegral:
         command = u + z
         np.minimum(np.maximum(command, -self._command_limit, out=command),
                    self._command_limit, out=command)
+        if barriers is not None:
+            command = self._respect_barriers(u, command, *barriers)
         self.value = command - u
         return command
+
+    def _respect_barriers(self, u: np.ndarray, command: np.ndarray, A: np.ndarray,
+                          upper: np.ndarray) -> np.ndarray:
+        """The command with its integral part moved back into the barrier rows.
+
+        Each row r that the command leaves, a_r . v > b_r, is restored by
+        the smallest change along a_r (cyclic projections onto the violated
+        half-spaces, then the box again; a few passes, since u itself meets
+        every row and lies in the box, the projection of the integral part
+        toward u always finds a point that does). The rows are linear in the
+        command, so this is exact for each row in turn; after the passes,
+        any row still left is met by falling back toward u along the
+        segment command -> u, on which every row is met at u.
+        """
+        flat_u = u.reshape(-1)
+        v = command.reshape(-1).copy()
+        excess = A @ v - upper
+        if not (excess > 0.0).any():
+            return command
+        norms = (A * A).sum(axis=1)
+        for _ in range(3):
+            for r in np.flatnonzero(excess > 0.0):
+                if norms[r] > 0.0:
+                    v -= (excess[r] / norms[r]) * A[r]
+                    excess = A @ v - upper
+            np.minimum(np.maximum(v, -self._command_limit), self._command_limit, out=v)
+            excess = A @ v - upper
+            if not (excess > 1e-12).any():
+                return v.reshape(command.shape)
+        # Fall back along the segment toward u (u meets every row).
+        slack_u = upper - A @ flat_u
+        step = A @ (v - flat_u)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            limits = np.where(step > 0.0, np.maximum(slack_u, 0.0) / step, np.inf)
+        t = min(1.0, float(limits.min()))
+        return (flat_u + t * (v - flat_u)).reshape(command.shape)

@@ -259,7 +259,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         else:
             # u was held over the period that just ended: integrate its error.
             v_cmd = (np.zeros((4, 2)) if result.fallback  # hover; the integral holds
-                     else integral.command(u, u_held if k > 0 else None, velocity[:, :2]))
+                     else integral.command(u, u_held if k > 0 else None, velocity[:, :2],
+                                           qp.barrier_rows() if options.with_safety else None))
 
         t[k] = data.time
         u_log[k], cmd_log[k], slack[k] = u, v_cmd, result.slack
