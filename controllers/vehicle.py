@@ -31,6 +31,9 @@ class QuadrotorParams:
             the vehicle footprint.
         hardpoint_offset: Depth of the payload hardpoint below the body
             centre [m]; the boom ball joint sits there.
+        rotor_top_height: Height of the rotor ducts' top rim above the
+            hardpoint [m] (rotor plane 0.015 m above the centre, ducts 0.02 m
+            tall), for the footprint bound of controllers/margins.py.
     """
 
     mass: float = 1.0
@@ -41,6 +44,7 @@ class QuadrotorParams:
     spin_directions: tuple[int, int, int, int] = (1, -1, 1, -1)
     rotor_radius: float = 0.045
     hardpoint_offset: float = 0.05
+    rotor_top_height: float = 0.075
 
     @property
     def rotor_positions(self) -> np.ndarray:
