@@ -27,6 +27,11 @@ CLF 1 4 dU_1/dt with U_1 = |p_cT|^2 / 2; CLF 2 dU_2/dt with
 U_2 = (|p_1c| - R)^2 / 2; obstacle rows -dh_m/dt with lambda* held fixed;
 vehicle rows -d|p_k,o|/dt.
 
+Each group of rows is a row family of :mod:`controllers.cbf_rows` (its
+count, sparsity, names, float fill, sampled-data bound and the function it
+differentiates); :func:`row_families` lists them in the order above and
+:class:`CbfQp` lays them out, so a new group of rows is one new family.
+
 Each step first re-solves the previous step's active set on the new rows
 (the hot start of :meth:`CbfQp.solve`), which certifies the exact optimum on
 almost every step at the control rate. When it does not, OSQP runs: set up
@@ -44,7 +49,18 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg.lapack import dposv as _dposv
 
-from controllers.geometry import EDGES, closest_boundary_point, shape_barrier
+from controllers.cbf_rows import (
+    EDGE_RHS_FLUSH,
+    BoxRows,
+    ClfCircleRows,
+    ClfTargetRows,
+    DiscObstacleRows,
+    EdgeRows,
+    RingFloats,
+    RowFamily,
+    ShapeRows,
+    VehicleDiscRows,
+)
 from controllers.osqp_session import SOLVED, USABLE_STATUS, OsqpSession, OsqpSolution
 from controllers.sampled_data import ZohBounds, safe_input_scale
 
@@ -100,18 +116,6 @@ DUAL_ACTIVE_SET_ITERATIONS = 50
 HOT_START_STATUS = "solved (active set, hot start)"
 """QpResult.status of a step certified from the previous step's active set."""
 
-EDGE_RHS_FLUSH = 1e-12
-"""Edge right-hand sides -k (|p_ij| - d) below this [m/s] are set to 0.
-
-They are round-off once the runner's projection has made the ring exact;
-flushing them keeps OSQP's lower bounds unchanged from step to step (so
-they need no update) and changes each row by < 1e-12, far below the 1e-7
-solver tolerance."""
-
-_NORM_EPS = 1e-12
-_EDGE_PAIRS = tuple((int(i), int(j)) for i, j in EDGES)
-
-
 @dataclass(frozen=True)
 class QpParams:
     """What the QP needs to know; the runners build it from a Scenario.
@@ -164,6 +168,27 @@ class QpParams:
     @property
     def num_obstacles(self) -> int:
         return len(self.obstacle_radii)
+
+
+def row_families(params: QpParams, zoh: ZohBounds | None = None) -> list[RowFamily]:
+    """The row families of eq. (19) for ``params``, in row order (see the
+    module docstring); ``zoh``: the hold period's bounds, None without the
+    sampled-data rows."""
+    centers = np.array(params.obstacle_centers, dtype=float).reshape(-1, 2)
+    radii = np.array(params.obstacle_radii, dtype=float)
+    kappa = params.barrier_linear_gain
+    families: list[RowFamily] = [
+        EdgeRows(params.edge_length, params.edge_stabilization),
+        ShapeRows(params.eta, params.delta_min, params.delta_max, params.u_max),
+        ClfTargetRows(params.target, params.beta_T),
+        ClfCircleRows(params.standoff_radius, params.beta_c),
+        DiscObstacleRows(centers, radii, params.gamma, kappa, params.u_max, zoh),
+    ]
+    if params.vehicle_radius > 0 and params.num_obstacles > 0:
+        families.append(VehicleDiscRows(centers, radii, params.vehicle_radius, params.gamma,
+                                        kappa, params.u_max, zoh))
+    families.append(BoxRows(params.u_max))
+    return families
 
 
 @dataclass
@@ -243,63 +268,62 @@ class CbfQp:
     def __init__(self, params: QpParams, use_public_api: bool = False,
                  hot_start: bool = True) -> None:
         self.params = params
-        m_obs = params.num_obstacles
         self._centers = np.array(params.obstacle_centers, dtype=float).reshape(-1, 2)
         self._radii = np.array(params.obstacle_radii, dtype=float)
         self._target = np.array(params.target, dtype=float)
-        self._vehicle_rows = params.vehicle_radius > 0 and m_obs > 0
-        n_vehicle = 4 * m_obs if self._vehicle_rows else 0
+        self._zoh = (ZohBounds.for_box(params.u_max, params.edge_length, params.sampled_data_period)
+                     if params.sampled_data_period > 0 else None)
+        self.families = row_families(params, self._zoh)
+        fam = {type(f): f for f in self.families}
+        self._shape_family: ShapeRows = fam[ShapeRows]
+        self._disc_family: DiscObstacleRows = fam[DiscObstacleRows]
+        self._vehicle_family: VehicleDiscRows | None = fam.get(VehicleDiscRows)
+        self._vehicle_rows = self._vehicle_family is not None
 
-        self.row_edges = slice(0, 4)
-        self.row_shape = 4
-        self.row_clf_target = 5
-        self.row_clf_circle = 6
-        self.row_obstacles = slice(7, 7 + m_obs)
-        self.row_vehicles = slice(7 + m_obs, 7 + m_obs + n_vehicle)
-        self.row_box = slice(7 + m_obs + n_vehicle, 15 + m_obs + n_vehicle)
-        self.num_rows = 15 + m_obs + n_vehicle
+        offsets, start = {}, 0
+        for family in self.families:
+            offsets[type(family)] = slice(start, start + family.num_rows)
+            start += family.num_rows
+        self.num_rows = start
+        self.family_rows = [offsets[type(f)] for f in self.families]
+        """The rows of each family of :attr:`families`, as slices."""
+        self.row_edges = offsets[EdgeRows]
+        self.row_shape = offsets[ShapeRows].start
+        self.row_clf_target = offsets[ClfTargetRows].start
+        self.row_clf_circle = offsets[ClfCircleRows].start
+        self.row_obstacles = offsets[DiscObstacleRows]
+        after_obstacles = self.row_obstacles.stop
+        self.row_vehicles = offsets.get(VehicleDiscRows, slice(after_obstacles, after_obstacles))
+        self.row_box = offsets[BoxRows]
+        self.names = [name for family in self.families for name in family.names]
 
+        # (row, col) of every value _assemble writes, in the order it writes them;
+        # the pattern adds each family's constant entries.
+        fill, constants = [], []
+        for family, rows in zip(self.families, self.family_rows):
+            fill += [(rows.start + r, c) for r, cols in enumerate(family.columns) for c in cols]
+            constants += [(rows.start + r, c, v) for r, c, v in family.constants]
         pattern = np.zeros((self.num_rows, 10), dtype=bool)
-        for row, (i, j) in enumerate(EDGES):
-            pattern[row, [2 * i, 2 * i + 1, 2 * j, 2 * j + 1]] = True
-        pattern[self.row_shape, [0, 1, 4, 5]] = True
-        pattern[self.row_clf_target, list(range(8)) + [8]] = True
-        pattern[self.row_clf_circle, list(range(8)) + [9]] = True
-        pattern[self.row_obstacles, :8] = True
-        for m in range(m_obs if self._vehicle_rows else 0):
-            for k in range(4):
-                pattern[self.row_vehicles.start + 4 * m + k, [2 * k, 2 * k + 1]] = True
-        pattern[self.row_box, :8] = np.eye(8, dtype=bool)
+        for r, c in fill:
+            pattern[r, c] = True
+        for r, c, _ in constants:
+            pattern[r, c] = True
         # CSC order: column by column, rows ascending within a column.
         cols, rows = np.nonzero(pattern.T)
         self._nz_rows, self._nz_cols = rows, cols
-        self.names = (
-            [f"edge({i + 1},{j + 1})" for i, j in EDGES]
-            + ["shape", "clf_target", "clf_circle"]
-            + [f"obstacle{m + 1}" for m in range(m_obs)]
-            + [f"vehicle{k + 1}_obstacle{m + 1}" for m in range(n_vehicle // 4) for k in range(4)]
-            + [f"box_u{k // 2 + 1}{'xy'[k % 2]}" for k in range(8)]
-        )
-
-        # (row, col) of every value _assemble writes, in the order it writes them.
-        fill = [(r, c) for r, (i, j) in enumerate(EDGES) for c in (2 * i, 2 * i + 1, 2 * j, 2 * j + 1)]
-        fill += [(self.row_shape, c) for c in (0, 1, 4, 5)]
-        fill += [(self.row_clf_target, c) for c in range(8)]
-        fill += [(self.row_clf_circle, c) for c in range(8)]
-        fill += [(self.row_obstacles.start + m, c) for m in range(m_obs) for c in range(8)]
-        fill += [(self.row_vehicles.start + 4 * m + k, c) for m in range(n_vehicle // 4)
-                 for k in range(4) for c in (2 * k, 2 * k + 1)]
         fill_r, fill_c = (np.array(v, dtype=int) for v in zip(*fill))
         self._fill_flat = fill_r * 10 + fill_c
         self._nz_flat = self._nz_rows * 10 + self._nz_cols
-        self._num_state_rows = self.row_box.start  # rows whose bound _assemble writes
-        self._target_xy = (float(self._target[0]), float(self._target[1]))
-        self._obstacles = [(float(c[0]), float(c[1]), float(r))
-                           for c, r in zip(self._centers, self._radii)]
-        self._vehicle_obstacles = [(x, y, r + params.vehicle_radius) for x, y, r in self._obstacles]
-        self._zoh = (ZohBounds.for_box(params.u_max, params.edge_length, params.sampled_data_period)
-                     if params.sampled_data_period > 0 else None)
-        self._barrier_rows = np.arange(self.row_obstacles.start, self.row_vehicles.stop)
+        fixed = [f.fixed_bounds is not None for f in self.families]
+        if fixed != sorted(fixed):
+            raise AssertionError("families with fixed bounds must come last")
+        self._filled_families = [f for f in self.families if f.fixed_bounds is None]
+        self._num_state_rows = sum(f.num_rows for f in self._filled_families)
+        """Rows whose bound _assemble writes (the leading ones)."""
+        self._ring = RingFloats()
+        self._barrier_rows = np.concatenate(
+            [np.arange(r.start, r.stop) for f, r in zip(self.families, self.family_rows)
+             if f.barrier] or [np.zeros(0, dtype=int)])
         self._relaxed_upper: list[float] = []  # the barrier rows' bounds with u = 0 feasible
         # Every row as an upper bound, G x <= h (the active-set methods'
         # form): rows 0..m-1 are A x <= upper, the last 8 are -u <= u_max,
@@ -311,23 +335,26 @@ class CbfQp:
         self._A = self._G[: self.num_rows]
         self._A_flat = self._A.reshape(-1)  # a view: writes land in _A and _G
         self._upper = self._h[: self.num_rows]
-        self._A[self.row_box, :8] = np.eye(8)
         self._G[self.num_rows:, :8] = -np.eye(8)
         self._h[self.num_rows:] = params.u_max
-        self._A[self.row_clf_target, 8] = -1.0
-        self._A[self.row_clf_circle, 9] = -1.0
+        for r, c, v in constants:
+            self._A[r, c] = v
         self._lower = np.full(self.num_rows, -np.inf)
-        self._lower[self.row_box] = -params.u_max
-        self._upper[self.row_box] = params.u_max
         self._has_lower = np.zeros(self.num_rows, dtype=bool)
-        self._has_lower[self.row_edges] = True
-        self._has_lower[self.row_box] = True
         self._is_equality = np.zeros(self.num_rows, dtype=bool)
-        self._is_equality[self.row_edges] = True
+        for family, rows in zip(self.families, self.family_rows):
+            if family.fixed_bounds is not None:
+                self._lower[rows], self._upper[rows] = family.fixed_bounds
+                self._has_lower[rows] = True
+            if family.equality:
+                self._has_lower[rows] = self._is_equality[rows] = True
         self._equality_rows = np.flatnonzero(self._is_equality).tolist()
         self._lower_only = np.flatnonzero(self._has_lower & ~self._is_equality)
         if not np.array_equal(self._lower_only, np.arange(self.num_rows)[self.row_box]):
             raise AssertionError("G's lower rows must be the box rows")
+        self._num_equality = int(self._is_equality.sum())
+        if not self._is_equality[: self._num_equality].all():
+            raise AssertionError("equality families must come first")
         self._edge_rhs: list[float] = []
         self._lower_changed = False
         self._previous_active: np.ndarray | list[int] | None = None
@@ -335,8 +362,6 @@ class CbfQp:
         working set of :meth:`_active_set`."""
         self._use_public_api = use_public_api
         self._hot_start = hot_start
-        self._vehicle_h = [math.inf] * n_vehicle
-        """The vehicle rows' h at the last assembled state, (4 M) [m]."""
 
         p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
         self._p_diag = p_diag
@@ -363,118 +388,30 @@ class CbfQp:
     def _assemble(self, p: np.ndarray) -> tuple[np.ndarray, float]:
         """Fill the persistent row buffers at positions p (4, 2) [m].
 
-        The geometry of four points is done in Python floats: at this size a
-        float operation costs ~50 ns and a numpy call ~1-2 us, and this runs
-        at the control rate next to an OSQP solve of similar cost. The values
-        are collected in lists and written with one call per buffer.
+        Each family of :attr:`families` appends its values and bounds, in
+        Python floats (:mod:`controllers.cbf_rows`); they are written with
+        one call per buffer.
 
         Returns:
-            (block, h_s): per obstacle [lambda*_m weights (4), p_lambda*_m (2),
-            h_m], shape (M, 7), and h_s of eq. (6).
+            (block, h_s): per disc obstacle [lambda*_m weights (4),
+            p_lambda*_m (2), h_m], shape (M, 7), and h_s of eq. (6).
         """
-        prm = self.params
-        u_max = prm.u_max
-        (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.tolist()
-        xs, ys = (x1, x2, x3, x4), (y1, y2, y3, y4)
-        sqrt = math.sqrt
-
-        # Edge rows, eq. (4) with stabilization. Right-hand sides below
-        # EDGE_RHS_FLUSH are round-off of an exact ring and are set to 0, so
-        # that an unchanged ring leaves OSQP's lower bounds untouched.
-        k_edge, d = prm.edge_stabilization, prm.edge_length
-        edges = []  # (x_i, y_i, dx, dy, |p_ij|^2) per edge, for the lambda* search
+        ring = self._ring
+        ring.update(p)
+        if self._zoh is not None and self.params.projection_allowance:
+            ring.projection_allowance = self._zoh.projection_allowance(ring.d13)
+        relaxed = self._relaxed_upper
+        relaxed.clear()
         vals: list[float] = []
-        rhs: list[float] = []
-        for i, j in _EDGE_PAIRS:
-            dx, dy = xs[i] - xs[j], ys[i] - ys[j]
-            n2 = dx * dx + dy * dy
-            n = sqrt(n2)
-            edges.append((xs[i], ys[i], dx, dy, n2))
-            ux, uy = dx / n, dy / n
-            vals += (ux, uy, -ux, -uy)
-            r = -k_edge * (n - d)
-            rhs.append(r if abs(r) >= EDGE_RHS_FLUSH else 0.0)
-        upper = list(rhs)
-
-        # Shape barrier, eq. (7).
-        dx, dy = x1 - x3, y1 - y3
-        d13 = sqrt(dx * dx + dy * dy)
-        h_s = shape_barrier(d13, prm.delta_min, prm.delta_max)
-        g = -(prm.delta_min + prm.delta_max - 2.0 * d13) / d13
-        vals += (g * dx, g * dy, -g * dx, -g * dy)
-        # Cap (see below): |A_r|_1 u_max + 1.
-        upper.append(min(prm.eta * h_s ** 3, 2.0 * abs(g) * (abs(dx) + abs(dy)) * u_max + 1.0))
-
-        # CLF rows of (19), with the mean centroid.
-        cx, cy = 0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4)
-        tx, ty = cx - self._target_xy[0], cy - self._target_xy[1]
-        vals += (tx, ty) * 4
-        upper.append(-prm.beta_T * (tx * tx + ty * ty))
-        qx, qy = x1 - cx, y1 - cy
-        r1c = sqrt(qx * qx + qy * qy)
-        err = r1c - prm.standoff_radius
-        s_c = err / max(r1c, _NORM_EPS)
-        vx, vy = s_c * qx, s_c * qy
-        vals += (0.75 * vx, 0.75 * vy) + (-0.25 * vx, -0.25 * vy) * 3
-        upper.append(-prm.beta_c * err * err)
-
-        # Obstacle rows, eq. (18), one per obstacle at its lambda*-point.
-        gamma, kappa = prm.gamma, prm.barrier_linear_gain
-        zoh = self._zoh
-        if zoh is not None:
-            period = zoh.period
-            e_p = zoh.projection_allowance(d13) if prm.projection_allowance else 0.0
-            relaxed = self._relaxed_upper
-            relaxed.clear()
-        lam: list[float] = []  # per obstacle: 4 weights, the point (2), h
-        for ox, oy, radius in self._obstacles:
-            best, best_r, best_t, best_x, best_y = closest_boundary_point(edges, ox, oy)
-            w = [0.0, 0.0, 0.0, 0.0]
-            i, j = _EDGE_PAIRS[best_r]
-            w[i] = 1.0 - best_t
-            w[j] += best_t
-            dist = sqrt(best)
-            h = dist - radius
-            lam += w
-            lam += (best_x, best_y, h)
-            # Divided by |p_lambda*,o| > 0: the same half-space, better scaled.
-            nx, ny = (best_x - ox) / dist, (best_y - oy) / dist
-            vals += (-w[0] * nx, -w[0] * ny, -w[1] * nx, -w[1] * ny,
-                     -w[2] * nx, -w[2] * ny, -w[3] * nx, -w[3] * ny)
-            # The weights sum to 1, so |A_r|_1 = |nx| + |ny|.
-            bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
-            if zoh is not None:  # sampled-data bound (module sampled_data)
-                sampled = (h - zoh.rotation_margin(dist) - e_p) / period
-                relaxed.append(min(bound, max(sampled, 0.0)))
-                bound = min(bound, sampled)
-            upper.append(bound)
-
-        # Per-vehicle footprint barriers (safety extension).
-        if self._vehicle_rows:
-            for m_index, (ox, oy, clear) in enumerate(self._vehicle_obstacles):
-                for k in range(4):
-                    dx, dy = xs[k] - ox, ys[k] - oy
-                    dist = sqrt(dx * dx + dy * dy)
-                    nx, ny = dx / dist, dy / dist
-                    vals += (-nx, -ny)
-                    h = dist - clear
-                    self._vehicle_h[k + 4 * m_index] = h
-                    bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
-                    if zoh is not None:  # exact between samples: |p + t u - o| is convex in t
-                        sampled = (h - e_p) / period
-                        relaxed.append(min(bound, max(sampled, 0.0)))
-                        bound = min(bound, sampled)
-                    upper.append(bound)
-
-        # A row without a slack cannot exceed |A_r|_1 u_max inside the box, so
-        # capping its bound there (the min() above) leaves the feasible set
-        # unchanged; it keeps far-away barriers (gamma h^3 ~ 1e3) from
-        # inflating OSQP's relative tolerance for the rows that matter.
+        upper: list[float] = []
+        for family in self._filled_families:
+            family.fill(ring, vals, upper, relaxed)
         self._A_flat[self._fill_flat] = vals
         self._upper[: self._num_state_rows] = upper
+        rhs = upper[: self._num_equality]
         if rhs != self._edge_rhs:
             self._edge_rhs = rhs
-            self._lower[self.row_edges] = rhs
+            self._lower[: self._num_equality] = rhs
             self._lower_changed = True
         elif any(rhs):
             # Unchanged but non-zero: OSQP compares a new u against its scaled
@@ -483,7 +420,8 @@ class CbfQp:
             # sides), so l goes with it. Only the exact zeros of a projected
             # ring are skipped.
             self._lower_changed = True
-        return np.array(lam).reshape(prm.num_obstacles, 7), h_s
+        return (np.array(self._disc_family.block).reshape(self.params.num_obstacles, 7),
+                self._shape_family.h_s)
 
     # ------------------------------------------------------------- solve
 
@@ -602,7 +540,8 @@ class CbfQp:
         e_p = zoh.projection_allowance(self.params.delta_min) if self.params.projection_allowance \
             else 0.0
         nearest = min(min(result.h_obstacle.tolist(), default=math.inf),
-                      min(self._vehicle_h, default=math.inf))
+                      min(self._vehicle_family.h if self._vehicle_rows else (),
+                          default=math.inf))
         if nearest >= zoh.period * speed + e_p:
             return 1.0
         alpha = safe_input_scale(p, u, zoh.period, self._centers, self._radii,

@@ -609,3 +609,134 @@ def test_repeated_state_with_nonzero_edge_rhs_is_never_rejected(params: QpParams
             assert not again.fallback, again.status
             np.testing.assert_allclose(again.u, first.u, atol=1e-6)
     assert qp.failures == 0
+
+
+# ---------------------------------------------------------------- row families
+
+
+@pytest.mark.parametrize("which", ["plain", "safety"])
+def test_every_family_differentiates_its_own_function(which: str, params: QpParams,
+                                                      safety_params: QpParams) -> None:
+    """Each row family's rows are the time derivative of the function it names
+    (``differentiated``), and that function is the one written above in this test
+    (row_derivatives), so a family cannot differentiate the wrong barrier."""
+    prm = params if which == "plain" else safety_params
+    qp = CbfQp(prm)
+    rng = np.random.default_rng(43)
+    covered = 0
+    for p in fd_states(rng, prm, 15):
+        rows = qp.constraint_rows(p)
+        funcs = row_derivatives(p, prm)
+        for family, block in zip(qp.families, qp.family_rows):
+            f = family.differentiated(p)
+            names = rows.names[block]
+            q = p + rng.normal(0.0, 0.02, p.shape)  # off the state: witnesses stay frozen
+            if not names[0].startswith("box"):
+                independent = np.array([funcs[n](q) for n in names])
+                np.testing.assert_allclose(f(q), independent, rtol=1e-12, atol=1e-12)
+            for _ in range(2):
+                u = rng.uniform(-1, 1, (4, 2))
+                deriv = (f(p + FD_EPS * u) - f(p - FD_EPS * u)) / (2 * FD_EPS)
+                for r, name in enumerate(names):
+                    assert rows.A[block.start + r, :8] @ u.ravel() == pytest.approx(
+                        deriv[r], abs=fd_tol(float(f(p)[r]))), name
+            covered += family.num_rows
+    assert covered == 15 * qp.num_rows
+
+
+def monolithic_rows(p: np.ndarray, prm: QpParams) -> tuple[list[float], list[float], list[float]]:
+    """The rows' variable values (fill order), upper bounds and relaxed bounds of the
+    single-loop assembly CbfQp had before its rows were split into families, written
+    out here operation for operation: the families must reproduce it bit for bit
+    (this is what keeps the paper runs bit-identical)."""
+    import math
+
+    from controllers.sampled_data import ZohBounds
+
+    zoh = (ZohBounds.for_box(prm.u_max, prm.edge_length, prm.sampled_data_period)
+           if prm.sampled_data_period > 0 else None)
+    (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.tolist()
+    xs, ys = (x1, x2, x3, x4), (y1, y2, y3, y4)
+    edges, vals, upper, relaxed = [], [], [], []
+    for i, j in EDGES.tolist():
+        dx, dy = xs[i] - xs[j], ys[i] - ys[j]
+        n2 = dx * dx + dy * dy
+        n = math.sqrt(n2)
+        edges.append((xs[i], ys[i], dx, dy, n2))
+        vals += (dx / n, dy / n, -dx / n, -dy / n)
+        r = -prm.edge_stabilization * (n - prm.edge_length)
+        upper.append(r if abs(r) >= EDGE_RHS_FLUSH else 0.0)
+    dx, dy = x1 - x3, y1 - y3
+    d13 = math.sqrt(dx * dx + dy * dy)
+    h_s = (d13 - prm.delta_min) * (prm.delta_max - d13)
+    g = -(prm.delta_min + prm.delta_max - 2.0 * d13) / d13
+    vals += (g * dx, g * dy, -g * dx, -g * dy)
+    upper.append(min(prm.eta * h_s ** 3, 2.0 * abs(g) * (abs(dx) + abs(dy)) * prm.u_max + 1.0))
+    cx, cy = 0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4)
+    tx, ty = cx - prm.target[0], cy - prm.target[1]
+    vals += (tx, ty) * 4
+    upper.append(-prm.beta_T * (tx * tx + ty * ty))
+    qx, qy = x1 - cx, y1 - cy
+    r1c = math.sqrt(qx * qx + qy * qy)
+    err = r1c - prm.standoff_radius
+    s_c = err / max(r1c, 1e-12)
+    vx, vy = s_c * qx, s_c * qy
+    vals += (0.75 * vx, 0.75 * vy) + (-0.25 * vx, -0.25 * vy) * 3
+    upper.append(-prm.beta_c * err * err)
+    e_p = zoh.projection_allowance(d13) if zoh is not None and prm.projection_allowance else 0.0
+
+    def barrier(bound: float, clearance: float) -> float:
+        if zoh is None:
+            return bound
+        relaxed.append(min(bound, max(clearance / zoh.period, 0.0)))
+        return min(bound, clearance / zoh.period)
+
+    gamma, kappa = prm.gamma, prm.barrier_linear_gain
+    for (ox, oy), radius in zip(prm.obstacle_centers, prm.obstacle_radii):
+        best, best_r, best_t, bx, by = math.inf, 0, 0.0, x1, y1
+        for r, (xi, yi, ex, ey, n2) in enumerate(edges):
+            t = min(max(((ox - xi) * ex + (oy - yi) * ey) / -n2, 0.0), 1.0)
+            px, py = xi - t * ex, yi - t * ey
+            d2 = (px - ox) * (px - ox) + (py - oy) * (py - oy)
+            if d2 < best:
+                best, best_r, best_t, bx, by = d2, r, t, px, py
+        w = [0.0] * 4
+        i, j = EDGES.tolist()[best_r]
+        w[i] = 1.0 - best_t
+        w[j] += best_t
+        dist = math.sqrt(best)
+        h = dist - radius
+        nx, ny = (bx - ox) / dist, (by - oy) / dist
+        vals += [c for k in range(4) for c in (-w[k] * nx, -w[k] * ny)]
+        bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * prm.u_max + 1.0)
+        rot = zoh.rotation_margin(dist) if zoh is not None else 0.0
+        upper.append(barrier(bound, h - rot - e_p))
+    if prm.vehicle_radius > 0:
+        for (ox, oy), radius in zip(prm.obstacle_centers, prm.obstacle_radii):
+            for k in range(4):
+                dx, dy = xs[k] - ox, ys[k] - oy
+                dist = math.sqrt(dx * dx + dy * dy)
+                nx, ny = dx / dist, dy / dist
+                vals += (-nx, -ny)
+                h = dist - (float(radius) + prm.vehicle_radius)
+                bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * prm.u_max + 1.0)
+                upper.append(barrier(bound, h - e_p))
+    return vals, upper, relaxed
+
+
+@pytest.mark.parametrize("sampled", [False, True])
+@pytest.mark.parametrize("which", ["plain", "safety"])
+def test_family_assembly_is_bit_identical_to_the_single_loop(
+        which: str, sampled: bool, params: QpParams, safety_params: QpParams,
+        paper_log: RunLog) -> None:
+    prm = params if which == "plain" else safety_params
+    if sampled:
+        prm = replace(prm, sampled_data_period=0.01, barrier_linear_gain=1.5)
+    qp = CbfQp(prm)
+    states = fd_states(np.random.default_rng(7), prm, 20) + list(paper_log.p[::500])
+    for p in states:
+        qp._assemble(p)
+        vals, upper, relaxed = monolithic_rows(p, prm)
+        assert qp._A_flat[qp._fill_flat].tolist() == vals
+        assert qp._upper[: len(upper)].tolist() == upper
+        assert qp._relaxed_upper == relaxed
