@@ -12,8 +12,12 @@ rows                  constraint
 5      CLF 1 (19)     <sum_k u_k, p_cT> + beta_T |p_cT|^2 <= zeta_1
 6      CLF 2 (19)     (|p_1c| - R) <u_1 - u_c, e_1c> + beta_c (|p_1c| - R)^2 <= zeta_2
 7..    obstacles (18) -<u_lambda*_m, n_m> <= gamma h_m^3,  n_m = unit(p_lambda*_m,o)
+...    polygons       -<u_lambda, n> <= gamma h^3, two rows per convex obstacle
+                      (one per contact witness, :mod:`controllers.convex`)
 ...    vehicles       -<u_k, unit(p_k,o)> <= gamma (|p_k,o| - R_o - r_v)^3
                       (safety extension, only when vehicle_radius > 0)
+...    vehicles vs    -<u_k, n_k> <= gamma (sd(p_k, obstacle) - r_v)^3, per
+       polygons       convex obstacle and UAV (same condition)
 last 8 box (2)        -u_max <= u_k^x, u_k^y <= u_max
 ====================  ==========================================================
 
@@ -56,11 +60,14 @@ from controllers.cbf_rows import (
     ClfTargetRows,
     DiscObstacleRows,
     EdgeRows,
+    PolygonObstacleRows,
     RingFloats,
     RowFamily,
     ShapeRows,
     VehicleDiscRows,
+    VehiclePolygonRows,
 )
+from controllers.convex import ConvexObstacle
 from controllers.osqp_session import SOLVED, USABLE_STATUS, OsqpSession, OsqpSolution
 from controllers.sampled_data import ZohBounds, safe_input_scale
 
@@ -130,6 +137,8 @@ class QpParams:
         target: p_T, shape (2,) [m]; standoff_radius: R [m].
         obstacle_centers: (M, 2) [m]; obstacle_radii: (M,) [m], already
             inflated by any safety margin.
+        polygon_obstacles: convex obstacles (boxes, polygons), already
+            inflated by any safety margin (:mod:`controllers.convex`).
         vehicle_radius: r_v of the per-vehicle barrier [m]; 0 disables.
         barrier_linear_gain: kappa [1/s] of an extra linear class-K term in
             the obstacle and vehicle rows, bound gamma h^3 + kappa h. 0 is
@@ -150,6 +159,7 @@ class QpParams:
     standoff_radius: float
     obstacle_centers: tuple[tuple[float, float], ...] = ()
     obstacle_radii: tuple[float, ...] = ()
+    polygon_obstacles: tuple[ConvexObstacle, ...] = ()
     eta: float = 5.0
     delta_min: float = 1.0
     delta_max: float = 3.87
@@ -184,9 +194,15 @@ def row_families(params: QpParams, zoh: ZohBounds | None = None) -> list[RowFami
         ClfCircleRows(params.standoff_radius, params.beta_c),
         DiscObstacleRows(centers, radii, params.gamma, kappa, params.u_max, zoh),
     ]
+    polygons = tuple(params.polygon_obstacles)
+    if polygons:
+        families.append(PolygonObstacleRows(polygons, params.gamma, kappa, params.u_max, zoh))
     if params.vehicle_radius > 0 and params.num_obstacles > 0:
         families.append(VehicleDiscRows(centers, radii, params.vehicle_radius, params.gamma,
                                         kappa, params.u_max, zoh))
+    if params.vehicle_radius > 0 and polygons:
+        families.append(VehiclePolygonRows(polygons, params.vehicle_radius, params.gamma,
+                                           kappa, params.u_max, zoh))
     families.append(BoxRows(params.u_max))
     return families
 
@@ -207,6 +223,8 @@ class QpResult:
         h_obstacle: h_lambda*_m = |p_lambda*,o| - R_o, (M,) [m], with the
             radii the QP used.
         h_shape: h_s of eq. (6) [m^2].
+        h_polygon: h per convex obstacle, (P,) [m], with the inflation the
+            QP used (:class:`~controllers.cbf_rows.PolygonObstacleRows`).
         zoh_scale: alpha in [0, 1] by which the sampled-data certificate
             scaled the input (1: unchanged; always 1 without it).
         relaxed: The sampled-data rows' bounds were raised to 0 for this
@@ -224,6 +242,7 @@ class QpResult:
     h_shape: float
     zoh_scale: float = 1.0
     relaxed: bool = False
+    h_polygon: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -279,6 +298,9 @@ class CbfQp:
         self._disc_family: DiscObstacleRows = fam[DiscObstacleRows]
         self._vehicle_family: VehicleDiscRows | None = fam.get(VehicleDiscRows)
         self._vehicle_rows = self._vehicle_family is not None
+        self._polygon_families = [f for f in self.families
+                                  if isinstance(f, (PolygonObstacleRows, VehiclePolygonRows))]
+        self._polygon_family: PolygonObstacleRows | None = fam.get(PolygonObstacleRows)
 
         offsets, start = {}, 0
         for family in self.families:
@@ -293,7 +315,10 @@ class CbfQp:
         self.row_clf_circle = offsets[ClfCircleRows].start
         self.row_obstacles = offsets[DiscObstacleRows]
         after_obstacles = self.row_obstacles.stop
-        self.row_vehicles = offsets.get(VehicleDiscRows, slice(after_obstacles, after_obstacles))
+        self.row_polygons = offsets.get(PolygonObstacleRows,
+                                        slice(after_obstacles, after_obstacles))
+        after_polygons = self.row_polygons.stop
+        self.row_vehicles = offsets.get(VehicleDiscRows, slice(after_polygons, after_polygons))
         self.row_box = offsets[BoxRows]
         self.names = [name for family in self.families for name in family.names]
 
@@ -471,6 +496,8 @@ class CbfQp:
             self.failures += 1
         result = self._result(x, status, iterations, block, h_s)
         result.relaxed = relaxed
+        if self._polygon_family is not None:
+            result.h_polygon = np.array(self._polygon_family.h[::2])
         if self._zoh is not None and x is not None:
             result.zoh_scale = self._certify(p, result)
         return result
@@ -542,11 +569,16 @@ class CbfQp:
         nearest = min(min(result.h_obstacle.tolist(), default=math.inf),
                       min(self._vehicle_family.h if self._vehicle_rows else (),
                           default=math.inf))
+        for family in self._polygon_families:
+            nearest = min(nearest, min(family.h, default=math.inf))
         if nearest >= zoh.period * speed + e_p:
             return 1.0
-        alpha = safe_input_scale(p, u, zoh.period, self._centers, self._radii,
-                                 self.params.vehicle_radius if self._vehicle_rows else 0.0,
-                                 projection=self.params.projection_allowance)
+        vehicle_radius = self.params.vehicle_radius
+        if not (self._vehicle_rows or self._polygon_families and vehicle_radius > 0):
+            vehicle_radius = 0.0
+        alpha = safe_input_scale(p, u, zoh.period, self._centers, self._radii, vehicle_radius,
+                                 projection=self.params.projection_allowance,
+                                 polygons=tuple(self.params.polygon_obstacles))
         if alpha < 1.0:
             self.scaled_steps += 1
             u *= alpha

@@ -31,6 +31,11 @@ from collections.abc import Callable
 
 import numpy as np
 
+from controllers.convex import (
+    ConvexObstacle,
+    ring_contact_floats,
+    vehicle_contact_floats,
+)
 from controllers.geometry import EDGES, closest_boundary_point, shape_barrier
 from controllers.sampled_data import ZohBounds
 
@@ -356,6 +361,160 @@ class VehicleDiscRows(RowFamily):
     def differentiated(self, p):
         centers = self.centers
         return lambda q: -np.linalg.norm(q[None] - centers[:, None], axis=2).ravel()
+
+
+class PolygonObstacleRows(RowFamily):
+    """Eq. (18) for convex obstacles (:mod:`controllers.convex`), two rows each.
+
+    h = signed distance between the payload ring and the (inflated)
+    obstacle; one row -<u_lambda, n> <= gamma h^3 + kappa h per contact
+    witness (lambda, n): the witnesses' minimum is dh/dt (Danskin). The row
+    count is fixed, so the second row repeats the first when the contact is
+    a single point; on parallel edges the two rows are the contact
+    segment's ends. Rows are unit-scaled (|n| = 1, weights sum to 1).
+
+    Sampled-data bound, as for discs: -<u_lambda, n> <= (h - c(r)) / T,
+    c(r) = rotation_margin(r) + e_p, with the lever r = h + r_o the distance
+    from the witness payload point to the obstacle's core point. Why the
+    supporting-line argument of :mod:`controllers.sampled_data` carries
+    over, by the kind of contact:
+
+    - payload edge vs obstacle vertex v (v inflated by r_o): this is the
+      disc case with centre v and radius r_o; the payload's supporting line
+      through the lambda-point turns by at most t Omega, and the bound with
+      r = |p_lambda - v| = h + r_o holds for the distance to v.
+    - payload vertex p_k vs obstacle edge: the obstacle lies behind its
+      fixed supporting line at the witness (normal n), and p_k moves on a
+      straight line, so <n, p_k(t) - y*> = (h + r_o) + t <n, u_k> exactly:
+      the first-order prediction has no rotation term at all, and c(r) >= e_p
+      is conservative.
+    - parallel edges: both ends of the contact segment are rows; the
+      payload edge is the affine interpolation of its ends, so against the
+      fixed obstacle line the whole segment is held when both ends are (the
+      edge case).
+
+    These hold for the witness features. Other features can close in within
+    one period only when a payload edge and an obstacle edge are nearly
+    (but not exactly) parallel, one witness row then bounding one end only:
+    the input certificate (:func:`controllers.sampled_data.safe_input_scale`)
+    checks every obstacle vertex (disc bound) and every payload vertex
+    against the obstacle's faces (exact linear bound), which is what makes
+    h >= 0 between samples rigorous.
+
+    ``h`` holds h per row at the last state [m] (two equal entries per
+    obstacle); :meth:`differentiated` freezes the witnesses.
+    """
+
+    barrier = True
+
+    def __init__(self, obstacles: tuple[ConvexObstacle, ...], gamma: float, kappa: float,
+                 u_max: float, zoh: ZohBounds | None) -> None:
+        self.obstacles = tuple(obstacles)
+        self.gamma, self.kappa, self.u_max, self.zoh = gamma, kappa, u_max, zoh
+        m_obs = len(self.obstacles)
+        self.num_rows = 2 * m_obs
+        self.names = tuple(f"polygon{m + 1}_witness{w + 1}" for m in range(m_obs) for w in range(2))
+        self.columns = (_U_COLUMNS,) * self.num_rows
+        self.h: list[float] = [math.inf] * self.num_rows
+        self.witnesses: list[tuple[tuple[float, ...], ...]] = []
+
+    def fill(self, ring, vals, upper, relaxed):
+        gamma, kappa, u_max, zoh = self.gamma, self.kappa, self.u_max, self.zoh
+        e_p = ring.projection_allowance
+        points = tuple(zip(ring.xs, ring.ys))
+        hs: list[float] = []
+        witnesses = []
+        for obstacle in self.obstacles:
+            h, found = ring_contact_floats(points, obstacle)
+            if len(found) == 1:
+                found = (found[0], found[0])
+            witnesses.append(found)
+            lever = max(h + obstacle.radius, 0.0)
+            for l1, l2, l3, l4, _, _, nx, ny in found:
+                vals += (-l1 * nx, -l1 * ny, -l2 * nx, -l2 * ny,
+                         -l3 * nx, -l3 * ny, -l4 * nx, -l4 * ny)
+                bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
+                if zoh is not None:
+                    bound = _sampled(bound, h - zoh.rotation_margin(lever) - e_p, zoh.period,
+                                     relaxed)
+                upper.append(bound)
+                hs.append(h)
+        self.h, self.witnesses = hs, witnesses
+
+    def differentiated(self, p):
+        saved = self.h, self.witnesses
+        ring = RingFloats()
+        ring.update(p)
+        self.fill(ring, [], [], [])
+        frozen = [(np.array(w[:4]), np.array(w[6:8]), np.array(w[4:6]))
+                  for pair in self.witnesses for w in pair]
+        h0 = list(self.h)
+        self.h, self.witnesses = saved
+
+        def minus_h(q):  # -(h0 + <n, lambda q - lambda p>): h with the witness frozen
+            return np.array([-(h + n @ (lam @ q - point))
+                             for h, (lam, n, point) in zip(h0, frozen)])
+        return minus_h
+
+
+
+class VehiclePolygonRows(RowFamily):
+    """Per-vehicle footprint barriers against convex obstacles: the disc of
+    radius r_v at each hardpoint, h = sd(p_k, obstacle) - r_v, one row
+    -<u_k, n_k> <= gamma h^3 + kappa h per (obstacle, UAV), obstacle-major.
+
+    With a hold period T the bound is also <= (h - e_p) / T. A point moving
+    on a straight line against a convex set: the signed distance is convex
+    along the line (a point-to-convex-set distance outside it, the maximum
+    of affine face distances inside), so sd(p_k + t u_k) >= h + t <n_k, u_k>
+    with n_k a (sub)gradient at t = 0, exact between samples as for discs.
+    Differentiates -(h + <n_k, q_k - p_k>) with n_k frozen; ``h`` holds the
+    rows' h at the last state (4 M) [m]."""
+
+    barrier = True
+
+    def __init__(self, obstacles: tuple[ConvexObstacle, ...], vehicle_radius: float,
+                 gamma: float, kappa: float, u_max: float, zoh: ZohBounds | None) -> None:
+        self.obstacles = tuple(obstacles)
+        self.vehicle_radius = vehicle_radius
+        self.gamma, self.kappa, self.u_max, self.zoh = gamma, kappa, u_max, zoh
+        m_obs = len(self.obstacles)
+        self.num_rows = 4 * m_obs
+        self.names = tuple(f"vehicle{k + 1}_polygon{m + 1}" for m in range(m_obs)
+                           for k in range(4))
+        self.columns = tuple((2 * k, 2 * k + 1) for _ in range(m_obs) for k in range(4))
+        self.h: list[float] = [math.inf] * self.num_rows
+        self.normals: list[tuple[float, float]] = []
+
+    def fill(self, ring, vals, upper, relaxed):
+        gamma, kappa, u_max, zoh, r_v = (self.gamma, self.kappa, self.u_max, self.zoh,
+                                         self.vehicle_radius)
+        xs, ys = ring.xs, ring.ys
+        e_p = ring.projection_allowance
+        hs: list[float] = []
+        normals = []
+        for obstacle in self.obstacles:
+            for k in range(4):
+                h, nx, ny = vehicle_contact_floats(xs[k], ys[k], obstacle, r_v)
+                vals += (-nx, -ny)
+                hs.append(h)
+                normals.append((nx, ny))
+                bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
+                if zoh is not None:
+                    bound = _sampled(bound, h - e_p, zoh.period, relaxed)
+                upper.append(bound)
+        self.h, self.normals = hs, normals
+
+    def differentiated(self, p):
+        saved = self.h, self.normals
+        ring = RingFloats()
+        ring.update(p)
+        self.fill(ring, [], [], [])
+        h0, normals = np.array(self.h), np.array(self.normals).reshape(-1, 2)
+        self.h, self.normals = saved
+        p0 = np.tile(p, (len(self.obstacles), 1))
+        return lambda q: -(h0 + ((np.tile(q, (len(self.obstacles), 1)) - p0) * normals).sum(1))
+
 
 
 class BoxRows(RowFamily):

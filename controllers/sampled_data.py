@@ -66,6 +66,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.convex import ConvexObstacle, vehicle_contact_floats
 from controllers.geometry import EDGES, signed_distances
 
 PROJECTION_SAFETY_FACTOR = 1.5
@@ -135,7 +136,8 @@ def projection_allowance(relative_speed: float, edge_length: float, period: floa
 
 def safe_input_scale(p: np.ndarray, u: np.ndarray, period: float, centers: np.ndarray,
                      radii: np.ndarray, vehicle_radius: float = 0.0,
-                     projection: bool = True) -> float:
+                     projection: bool = True,
+                     polygons: tuple[ConvexObstacle, ...] = ()) -> float:
     """Largest alpha in [0, 1] whose held input alpha u provably keeps every barrier.
 
     For each obstacle the lambda*-bound of the module docstring is evaluated
@@ -150,15 +152,27 @@ def safe_input_scale(p: np.ndarray, u: np.ndarray, period: float, centers: np.nd
     move outward but never deeper. The vehicle discs use their exact
     first-order bound |p_k + t u_k - o| >= |p_k - o| + t <n_k, u_k>.
 
+    A convex obstacle (core B inflated by r_o) is covered by its pieces:
+    for disjoint convex polygons the closest pair always has a vertex of
+    one of them, so dist(P(t), B) is the smaller of min_v dist(v, P(t))
+    over B's vertices v and min_k sd(p_k(t), B) over the payload vertices.
+    Each vertex v is a disc of radius r_o (the lambda*-bound above); each
+    payload vertex moves on a line, and sd(., B) is convex, so
+    sd(p_k + t u_k, B) >= sd(p_k, B) + t <n_k, u_k> with n_k its
+    (sub)gradient, exact as for the vehicle discs (with r_v added for
+    those). Every bound is >= 0 on the period, so no piece, hence not the
+    obstacle, is reached.
+
     Args:
         p: positions (4, 2) [m]; u: held input (4, 2) [m/s]; period: T [s].
         centers: (M, 2) [m]; radii: (M,) [m], as the QP uses them.
         vehicle_radius: r_v of the vehicle discs [m]; 0: none.
         projection: Include the projection allowance (kinematic runner).
+        polygons: convex obstacles as the QP uses them (inflated).
     Returns:
         alpha in [0, 1]; 1 when u is certified as it is.
     """
-    if centers.shape[0] == 0:
+    if centers.shape[0] == 0 and not polygons:
         return 1.0
     T = period
     speeds = np.sqrt((u * u).sum(axis=1))
@@ -182,6 +196,23 @@ def safe_input_scale(p: np.ndarray, u: np.ndarray, period: float, centers: np.nd
     else:
         e_lin = e_quad = 0.0
     alpha = 1.0
+    num_discs = centers.shape[0]
+    disc_centers, disc_radii = centers, radii
+    if polygons:  # every obstacle vertex as a disc of the obstacle's radius
+        disc_centers = np.concatenate([centers.reshape(-1, 2)]
+                                      + [o.array for o in polygons])
+        disc_radii = np.concatenate([radii] + [np.full(len(o.vertices), o.radius)
+                                               for o in polygons])
+        points = p.tolist()
+        for obstacle in polygons:
+            for k in range(4):
+                for r_v in ((0.0, vehicle_radius) if vehicle_radius > 0.0 else (0.0,)):
+                    hk, nx, ny = vehicle_contact_floats(points[k][0], points[k][1], obstacle, r_v)
+                    sk = nx * float(u[k, 0]) + ny * float(u[k, 1])
+                    alpha = min(alpha, _largest_scale(hk, T * sk - e_lin, e_quad))
+    centers, radii = disc_centers, disc_radii
+    if centers.shape[0] == 0:
+        return alpha
     # lambda*-rows
     a_pt = p[EDGES[:, 0]]
     ac = centers[:, None, :] - a_pt[None]  # (M, 4, 2)
@@ -199,7 +230,8 @@ def safe_input_scale(p: np.ndarray, u: np.ndarray, period: float, centers: np.nd
     a = T * T * (omega * omega * (r + T * V) * 0.5 + omega * V) + e_quad
     for hm, sm, am in zip(h.tolist(), s.tolist(), a.tolist()):
         alpha = min(alpha, _largest_scale(hm, T * sm - e_lin, am))
-    if vehicle_radius > 0.0:
+    if vehicle_radius > 0.0 and num_discs:
+        centers, radii = centers[:num_discs], radii[:num_discs]
         off = p[:, None, :] - centers[None]  # (4, M, 2)
         dist = np.sqrt((off * off).sum(-1))
         s_v = (off * u[:, None, :]).sum(-1) / np.maximum(dist, 1e-12)
@@ -333,3 +365,74 @@ def _real_roots(c3, c2, c1, c0, T: float) -> list[np.ndarray]:
         out[1, rest] = np.where(ok, r2, 0.0)
     out = np.where(np.isfinite(out), np.clip(out, 0.0, T), 0.0)
     return [row.reshape(shape) for row in out]
+
+
+def swept_polygon_clearance(p: np.ndarray, u: np.ndarray, period: float,
+                            obstacle: ConvexObstacle) -> np.ndarray:
+    """Exact minimum over each held period of the payload clearance to a convex obstacle.
+
+    For disjoint convex polygons the closest pair has a vertex of one of
+    them, so the clearance over the period is the smaller of (a) each
+    obstacle vertex against the moving ring, a disc of radius 0
+    (:func:`swept_clearance`), and (b) each moving payload vertex q + t v
+    against each static obstacle edge a + s e: min over (t, s) in
+    [0, T] x [0, 1] of |q - a + t v - s e|^2, a convex quadratic in two
+    variables, whose minimum is the unconstrained one when it lies in the
+    box, else on one of the box's four sides (each a clamped 1-D quadratic).
+    Overlap at either end of the period gives the signed distance there
+    (negative); a vertex that passes through an edge within the period gives
+    0 from (b). The obstacle's radius is subtracted throughout.
+
+    Args:
+        p: (S, 4, 2) positions at the start of each period [m].
+        u: (S, 4, 2) held inputs [m/s]. period: T [s].
+    Returns:
+        (S,) [m].
+    """
+    from controllers.convex import ring_distances
+
+    S = p.shape[0]
+    if S == 0:
+        return np.zeros(0)
+    T = float(period)
+    core = obstacle.array
+    best = swept_clearance(p, u, T, core, np.zeros(core.shape[0])).min(axis=1)
+    a = core  # (K, 2) edge starts
+    e = np.roll(core, -1, axis=0) - core  # (K, 2)
+    w = p[:, :, None, :] - a[None, None]  # q - a, (S, 4, K, 2)
+    v = np.broadcast_to(u[:, :, None, :], w.shape)
+    e_b = np.broadcast_to(e[None, None], w.shape)
+
+    def dot(x, y):
+        return (x * y).sum(-1)
+
+    vv, ee, ve = dot(v, v), dot(e_b, e_b), dot(v, e_b)
+    wv, we = dot(w, v), dot(w, e_b)
+
+    def value(t, s):
+        r = w + t[..., None] * v - s[..., None] * e_b
+        return dot(r, r)
+
+    safe_vv = np.where(vv > 0, vv, 1.0)
+    cands = []
+    for t_fixed in (0.0, T):  # sides t = 0, T: s = clamp((w + t v) . e / |e|^2)
+        t = np.full(vv.shape, t_fixed)
+        cands.append(value(t, np.clip((we + t * ve) / ee, 0.0, 1.0)))
+    for s_fixed in (0.0, 1.0):  # sides s = 0, 1: t = clamp(-(w - s e) . v / |v|^2)
+        s = np.full(vv.shape, s_fixed)
+        t = np.where(vv > 0, np.clip(-(wv - s * ve) / safe_vv, 0.0, T), 0.0)
+        cands.append(value(t, s))
+    det = vv * ee - ve * ve  # interior: [vv -ve; -ve ee] [t; s] = [-wv; we]
+    ok = det > 1e-12 * np.maximum(vv * ee, 1e-300)
+    safe_det = np.where(ok, det, 1.0)
+    t_in = (-wv * ee + ve * we) / safe_det
+    s_in = (vv * we - ve * wv) / safe_det
+    inside = ok & (t_in >= 0.0) & (t_in <= T) & (s_in >= 0.0) & (s_in <= 1.0)
+    cands.append(np.where(inside, value(np.where(inside, t_in, 0.0), np.where(inside, s_in, 0.0)),
+                          np.inf))
+    vertex_edge = np.sqrt(np.maximum(np.minimum.reduce(cands), 0.0)).min(axis=(1, 2))  # (S,)
+    best = np.minimum(best, vertex_edge)
+    ends = np.minimum(ring_distances(p, ConvexObstacle(obstacle.vertices)),
+                      ring_distances(p + T * u, ConvexObstacle(obstacle.vertices)))
+    best = np.where(ends < 0.0, np.minimum(best, ends), best)
+    return best - obstacle.radius

@@ -58,6 +58,8 @@ def _scenario(args: argparse.Namespace, overrides: dict[str, Any] | None = None)
     from mjsim.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
+    for note in scenario.notes:
+        print(f"note: {note}", file=sys.stderr)
     changes = {k: v for k, v in (overrides or {}).items() if v is not None}
     return scenario.with_overrides(**changes) if changes else scenario
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from controllers.cbf_qp import QpParams
-from mjsim.scenario import Scenario, require_disc_obstacles
+from mjsim.scenario import Scenario
 
 
 def qp_params(scenario: Scenario, with_safety: bool, *, sampled_data: bool = False,
@@ -11,8 +11,8 @@ def qp_params(scenario: Scenario, with_safety: bool, *, sampled_data: bool = Fal
     """Parameters of eq. (19) for ``scenario``.
 
     Args:
-        with_safety: Apply the ``[safety]`` table (obstacle radii inflated by
-            ``obstacle_margin``, per-vehicle barriers of radius
+        with_safety: Apply the ``[safety]`` table (obstacle radii, and box
+            and polygon obstacles, inflated by ``obstacle_margin``, per-vehicle barriers of radius
             ``vehicle_radius``, the linear class-K term
             ``barrier_linear_gain``).
         sampled_data: Add the sampled-data bounds and the input certificate
@@ -22,7 +22,6 @@ def qp_params(scenario: Scenario, with_safety: bool, *, sampled_data: bool = Fal
         projection_allowance: The runner projects the ring back onto its
             edge lengths after each period (the kinematic runner does).
     """
-    require_disc_obstacles(scenario)  # until the QP has rows for box and polygon obstacles
     g = scenario.guidance
     margin = scenario.safety.obstacle_margin if with_safety else 0.0
     return QpParams(
@@ -31,6 +30,7 @@ def qp_params(scenario: Scenario, with_safety: bool, *, sampled_data: bool = Fal
         standoff_radius=scenario.target.standoff_radius,
         obstacle_centers=tuple(o.center for o in scenario.obstacles),
         obstacle_radii=tuple(o.radius + margin for o in scenario.obstacles),
+        polygon_obstacles=tuple(o.convex.inflated(margin) for o in scenario.polygon_obstacles),
         eta=g.eta,
         delta_min=g.delta_min,
         delta_max=g.delta_max,

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from controllers.convex import point_distances, ring_distances
 from controllers.geometry import EDGES, signed_distances
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
@@ -19,37 +20,53 @@ CONVERGENCE_TOL_M = 0.1
 
 
 def obstacle_clearances(p: np.ndarray, scenario: Scenario) -> np.ndarray:
-    """Polygon-obstacle clearance (signed distance minus radius), (T, M) [m]."""
-    if not scenario.obstacles:
-        return np.zeros((p.shape[0], 0))
-    return signed_distances(p, scenario.obstacle_centers) - scenario.obstacle_radii[None, :]
+    """Payload-obstacle clearance per obstacle, discs then box and polygon
+    obstacles (``scenario.obstacles + scenario.polygon_obstacles``): the
+    signed distance between the payload polygon and the obstacle (a disc:
+    signed distance to the centre minus the radius), (T, M) [m]."""
+    columns = []
+    if scenario.obstacles:
+        columns.append(signed_distances(p, scenario.obstacle_centers)
+                       - scenario.obstacle_radii[None, :])
+    columns += [ring_distances(p, o.convex)[:, None] for o in scenario.polygon_obstacles]
+    return np.concatenate(columns, axis=1) if columns else np.zeros((p.shape[0], 0))
 
 
 def intersample_clearances(log: RunLog, scenario: Scenario) -> np.ndarray:
-    """Smallest payload clearance per obstacle between samples, (M,) [m].
+    """Smallest payload clearance per obstacle between samples, (M,) [m],
+    in :func:`obstacle_clearances`' order.
 
     Kinematic runs: exact on the zero-order-hold segments p_k + t u_k,
-    t in [0, T] (:func:`controllers.sampled_data.swept_clearance`); only the
-    periods that could reach below the smallest sampled clearance are
-    computed (no point moves farther than T max_k |u_k| in a period). Physics
-    runs: the minimum over every physics step (``extra["step_clearance"]``,
-    the polygon of the hardpoints at each MuJoCo step).
+    t in [0, T] (:func:`controllers.sampled_data.swept_clearance` for discs,
+    :func:`~controllers.sampled_data.swept_polygon_clearance` for box and
+    polygon obstacles); only the periods that could reach below the smallest
+    sampled clearance are computed (no point moves farther than
+    T max_k |u_k| in a period). Physics runs: the minimum over every physics
+    step (``extra["step_clearance"]``, the polygon of the hardpoints at each
+    MuJoCo step).
     """
-    if not scenario.obstacles:
+    m_disc = len(scenario.obstacles)
+    if not m_disc + len(scenario.polygon_obstacles):
         return np.zeros(0)
     if "step_clearance" in log.extra:
         return log.extra["step_clearance"].min(axis=0)
-    from controllers.sampled_data import swept_clearance
+    from controllers.sampled_data import swept_clearance, swept_polygon_clearance
 
     period = 1.0 / scenario.guidance.control_rate
     sample = obstacle_clearances(log.p, scenario)  # (T, M)
     best = sample.min(axis=0)
     reach = period * np.sqrt((log.u[:-1] ** 2).sum(axis=2)).max(axis=1)  # (T - 1,)
-    steps = np.flatnonzero(((sample[:-1] - reach[:, None]) < best[None]).any(axis=1))
+    close = (sample[:-1] - reach[:, None]) < best[None]  # (T - 1, M)
+    steps = np.flatnonzero(close[:, :m_disc].any(axis=1))
     if steps.size:
         swept = swept_clearance(log.p[steps], log.u[steps], period, scenario.obstacle_centers,
                                 scenario.obstacle_radii)
-        best = np.minimum(best, swept.min(axis=0))
+        best[:m_disc] = np.minimum(best[:m_disc], swept.min(axis=0))
+    for m, polygon in enumerate(scenario.polygon_obstacles, start=m_disc):
+        steps = np.flatnonzero(close[:, m])
+        if steps.size:
+            swept = swept_polygon_clearance(log.p[steps], log.u[steps], period, polygon.convex)
+            best[m] = min(best[m], float(swept.min()))
     return best
 
 
@@ -164,9 +181,12 @@ def physics_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
     tracking = extra["velocity"][..., :2] - extra["v_cmd"]  # (T, 4, 2)
     altitude = extra["hardpoints"][..., 2] - float(extra["altitude_ref_m"])
     hard_xy = extra["hardpoints"][..., :2]
-    vehicle_clearance = (
-        np.linalg.norm(hard_xy[:, :, None, :] - scenario.obstacle_centers[None, None], axis=3)
-        - scenario.obstacle_radii[None, None, :]).min(axis=(0, 1))
+    vehicle_clearance = [
+        (np.linalg.norm(hard_xy[:, :, None, :] - scenario.obstacle_centers[None, None], axis=3)
+         - scenario.obstacle_radii[None, None, :]).min(axis=(0, 1))]
+    vehicle_clearance += [np.atleast_1d(point_distances(hard_xy, o.convex).min())
+                          for o in scenario.polygon_obstacles]
+    vehicle_clearance = np.concatenate(vehicle_clearance)  # discs then polygons
     return {
         "collisions": int(extra["collisions"]),
         "tracking_error_rms_mps": float(np.sqrt(np.mean(np.sum(tracking ** 2, axis=2)))),

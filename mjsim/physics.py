@@ -31,15 +31,15 @@ from controllers.geometry import (
     lambda_points_batch,
     project_edges,
     shape_barrier,
-    signed_distances,
 )
 from controllers.vehicle import QuadrotorParams
 from controllers.velocity_integral import VelocityIntegral
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
 from mjsim.guidance import guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
+from mjsim.metrics import obstacle_clearances
 from mjsim.runlog import RunLog
-from mjsim.scenario import Scenario
+from mjsim.scenario import Scenario, ScenarioError
 
 FEEDFORWARD_WINDOW = 5
 """Control periods over which the reference velocity is averaged (50 ms)."""
@@ -143,6 +143,17 @@ def flight_gains(scenario: Scenario, compensation: str) -> FlightGains:
                        yaw_kp=f.yaw_kp, yaw_kd=f.yaw_kd, max_tilt=f.max_tilt)
 
 
+def require_modelled_obstacles(scenario: Scenario) -> None:
+    """Refuse box and polygon obstacles, which the MJCF (mjsim/assembly.py)
+    has no collision geometry for yet; the QP has rows for them, so
+    ``mjsim kinematic`` flies them. Raises ScenarioError (one line)."""
+    if scenario.polygon_obstacles:
+        raise ScenarioError(
+            f"obstacles: box and polygon obstacles are not in the MuJoCo model yet (physics runs "
+            f"fly disc obstacles only; mjsim kinematic flies them); this scenario has "
+            f"{len(scenario.polygon_obstacles)}")
+
+
 def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                 qp: CbfQp | None = None) -> RunLog:
     """Fly ``scenario`` on the MuJoCo plant.
@@ -152,6 +163,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     non-finite the run stops there; the partial log is returned with
     ``extra["unstable"] = 1`` and the reason in ``events``.
     """
+    require_modelled_obstacles(scenario)
     duration = scenario.sim.duration if options.duration is None else options.duration
     payload_mass = scenario.payload.mass if options.payload_mass is None else options.payload_mass
     compensation = options.compensation or scenario.flight.compensation
@@ -348,16 +360,14 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
 
 
 def _step_clearance(step_xy: np.ndarray, final_xy: np.ndarray, scenario: Scenario) -> np.ndarray:
-    """Payload clearance (signed polygon distance minus radius) per obstacle,
-    minimum over each period's physics steps, (periods + 1, M) [m]; the last
-    row is the final state."""
-    centers, radii = scenario.obstacle_centers, scenario.obstacle_radii
-    if not scenario.obstacles:
-        return np.zeros((step_xy.shape[0] + 1, 0))
+    """Payload clearance (signed distance between the hardpoint polygon and
+    the obstacle) per obstacle, discs then polygons
+    (:func:`mjsim.metrics.obstacle_clearances`), minimum over each period's
+    physics steps, (periods + 1, M) [m]; the last row is the final state."""
     periods, substeps = step_xy.shape[:2]
-    every = signed_distances(step_xy.reshape(-1, 4, 2), centers) - radii  # (periods substeps, M)
+    every = obstacle_clearances(step_xy.reshape(-1, 4, 2), scenario)  # (periods substeps, M)
     per_period = every.reshape(periods, substeps, -1).min(axis=1)
-    final = signed_distances(final_xy[None], centers) - radii
+    final = obstacle_clearances(final_xy[None], scenario)
     return np.concatenate([per_period, final], axis=0)
 
 

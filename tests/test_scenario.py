@@ -521,25 +521,23 @@ def test_disc_scenarios_are_written_as_before() -> None:
     assert parse_scenario(data).obstacles == parse_scenario(BASE).obstacles
 
 
-def test_runners_refuse_polygon_obstacles(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_physics_refuses_polygon_obstacles(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The QP flies box and polygon obstacles (tests/test_polygon_runs.py); the MJCF
+    has no geometry for them yet, so run_physics refuses them before any work."""
     from mjsim.cli import EXIT_INPUT, main
-    from mjsim.guidance import qp_params
-    from mjsim.kinematic import run_kinematic
     from mjsim.physics import PhysicsOptions, run_physics
 
     path = write(tmp_path, with_obstacle(BOX))
     s = load_scenario(path)
-    for run in (lambda: qp_params(s, with_safety=True), lambda: run_kinematic(s, duration=0.1),
-                lambda: run_physics(s, PhysicsOptions(duration=0.01))):
-        with pytest.raises(ScenarioError) as info:
-            run()
-        message = str(info.value)
-        assert message.startswith("obstacles: box and polygon obstacles are parsed but not "
-                                  "flown yet") and "\n" not in message
+    with pytest.raises(ScenarioError) as info:
+        run_physics(s, PhysicsOptions(duration=0.01))
+    message = str(info.value)
+    assert message.startswith("obstacles: box and polygon obstacles are not in the MuJoCo "
+                              "model yet") and "\n" not in message
     out = tmp_path / "out"
-    assert main(["kinematic", str(path), "--out", str(out), "--duration", "0.1"]) == EXIT_INPUT
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: obstacles: box and polygon")
+    assert main(["fly", str(path), "--out", str(out), "--duration", "0.1"]) == EXIT_INPUT
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1].startswith("error: obstacles: box and polygon")
     assert not (out / "metrics.json").exists()
 
 

@@ -1,0 +1,383 @@
+"""Box and polygon obstacles in the QP, the certificate, the sweep, the metrics and the runs.
+
+The independent side, written here: the signed distance between the payload
+polygon and a convex obstacle core from scratch (vertex-segment distances in
+both directions when a separating axis exists, else minus the smallest
+overlap over the edge normals of both polygons), evaluated on fine time
+grids for the between-sample checks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers.cbf_qp import CbfQp, QpParams
+from controllers.convex import convex_polygon
+from controllers.sampled_data import ZohBounds, safe_input_scale, swept_polygon_clearance
+from mjsim.kinematic import run_kinematic
+from mjsim.metrics import compute_metrics, intersample_clearances, obstacle_clearances
+from mjsim.scenario import parse_scenario
+
+T = 0.01
+D = 2.0
+FD_EPS = 1e-6
+START = [[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]]
+
+
+# ---------------------------------------------------------------- independent geometry
+
+
+def _point_segment(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|q - segment(a, b)| elementwise over broadcast (..., 2) arrays."""
+    e = b - a
+    t = np.clip(((q - a) * e).sum(-1) / (e * e).sum(-1), 0.0, 1.0)
+    return np.linalg.norm(q - a - t[..., None] * e, axis=-1)
+
+
+def brute_sd(p: np.ndarray, core: np.ndarray) -> np.ndarray:
+    """Signed distance between the filled ring p (N, 4, 2) and the convex polygon core (K, 2)."""
+    p = np.asarray(p, dtype=float).reshape(-1, 4, 2)
+    n_rows = p.shape[0]
+    a, a_next = p, np.roll(p, -1, axis=1)
+    b, b_next = core, np.roll(core, -1, axis=0)
+    ring_to_core = _point_segment(a[:, :, None], b[None, None], b_next[None, None])  # (N, 4, K)
+    core_to_ring = _point_segment(b[None, :, None], a[:, None], a_next[:, None])  # (N, K, 4)
+    gap = np.minimum(ring_to_core.reshape(n_rows, -1).min(1), core_to_ring.reshape(n_rows, -1).min(1))
+    # Separating axes: the edge normals of both polygons.
+    ea = a_next - a
+    axes = np.concatenate([np.stack([ea[..., 1], -ea[..., 0]], -1),
+                           np.broadcast_to(np.stack([(b_next - b)[:, 1], -(b_next - b)[:, 0]], -1),
+                                           (n_rows, b.shape[0], 2))], axis=1)
+    axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
+    pa = np.einsum("nij,nkj->nik", axes, p)  # (N, axes, 4)
+    pb = np.einsum("nij,kj->nik", axes, core)
+    separation = np.maximum(pb.min(-1) - pa.max(-1), pa.min(-1) - pb.max(-1)).max(axis=1)
+    return np.where(separation > 0, gap, separation)
+
+
+def brute_point_sd(q: np.ndarray, core: np.ndarray) -> np.ndarray:
+    """Signed distance from points q (..., 2) to the convex polygon core (K, 2)."""
+    b, b_next = core, np.roll(core, -1, axis=0)
+    dist = _point_segment(q[..., None, :], b, b_next).min(-1)
+    e = b_next - b
+    side = e[:, 0] * (q[..., None, 1] - b[:, 1]) - e[:, 1] * (q[..., None, 0] - b[:, 0])
+    ccw = np.sign(np.sum(b[:, 0] * b_next[:, 1] - b_next[:, 0] * b[:, 1]))
+    inside = np.all(side * ccw > 0, axis=-1)
+    return np.where(inside, -dist, dist)
+
+
+def ring_point_sd(p: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Signed distance from the point c to the filled ring p (N, 4, 2), (N,)."""
+    a, a_next = p, np.roll(p, -1, axis=1)
+    dist = _point_segment(c[None, None], a, a_next).min(axis=1)
+    e = a_next - a
+    side = e[..., 0] * (c[1] - a[..., 1]) - e[..., 1] * (c[0] - a[..., 0])
+    inside = np.all(side > 0, axis=1) | np.all(side < 0, axis=1)
+    return np.where(inside, -dist, dist)
+
+
+def box(center, size, yaw) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    hx, hy = size[0] / 2, size[1] / 2
+    local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    return local @ np.array([[c, s], [-s, c]]) + np.array(center)
+
+
+def rhombus(diag13: float, angle: float, center: np.ndarray) -> np.ndarray:
+    h13, h24 = diag13 / 2, math.sqrt(D * D - diag13 * diag13 / 4)
+    local = np.array([[-h13, 0.0], [0.0, -h24], [h13, 0.0], [0.0, h24]])
+    c, s = math.cos(angle), math.sin(angle)
+    return local @ np.array([[c, s], [-s, c]]) + center
+
+
+BOX = box((6.0, 4.0), (1.2, 0.7), 0.4)
+
+
+def near_states(rng: np.random.Generator, core: np.ndarray, n: int, lo: float, hi: float,
+                radius: float = 0.0) -> list[np.ndarray]:
+    """Rhombi whose clearance to core inflated by ``radius`` is in [lo, hi] [m]."""
+    states = []
+    while len(states) < n:
+        p = rhombus(rng.uniform(1.3, 3.5), rng.uniform(0, 2 * np.pi),
+                    core.mean(axis=0) + rng.uniform(-3.0, 3.0, 2))
+        h = float(brute_sd(p, core)[0]) - radius
+        if lo <= h <= hi:
+            states.append(p)
+    return states
+
+
+def polygon_params(obstacles, **changes) -> QpParams:
+    prm = QpParams(edge_length=D, target=(10.0, 4.0), standoff_radius=math.sqrt(2.0),
+                   polygon_obstacles=tuple(obstacles))
+    return replace(prm, **changes)
+
+
+# ---------------------------------------------------------------- rows
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.2])
+def test_polygon_rows_are_the_distance_derivative(margin: float) -> None:
+    """Danskin: at a state with one witness, the row's u-part is -dh/dt of the true
+    signed distance (the brute force above), and both rows of the obstacle agree."""
+    obstacle = convex_polygon(BOX).inflated(margin)
+    qp = CbfQp(polygon_params([obstacle]))
+    rng = np.random.default_rng(3)
+    rows_checked = 0
+    for p in near_states(rng, BOX, 25, 0.05 + margin, 1.5 + margin):
+        rows = qp.constraint_rows(p)
+        a = rows.A[qp.row_polygons, :8]
+        for _ in range(3):
+            u = rng.uniform(-1, 1, (4, 2))
+
+            def h(q: np.ndarray) -> float:
+                return float(brute_sd(q, BOX)[0]) - margin
+
+            deriv = (h(p + FD_EPS * u) - h(p - FD_EPS * u)) / (2 * FD_EPS)
+            assert -(a[0] @ u.ravel()) == pytest.approx(deriv, abs=1e-6)
+            assert -(a[1] @ u.ravel()) == pytest.approx(deriv, abs=1e-6)
+            rows_checked += 1
+        assert rows.names[qp.row_polygons] == ["polygon1_witness1", "polygon1_witness2"]
+    assert rows_checked == 75
+
+
+def test_parallel_contact_gives_both_ends_of_the_segment() -> None:
+    """A ring edge parallel to a box face: the two rows are the two ends of the
+    contact segment, and dh/dt along any u is the smaller of the two rows (one-sided
+    finite difference of the brute-force distance)."""
+    core = box((6.2, 4.0), (1.0, 1.0), 0.0)  # face x = 5.7 facing the ring's edge x = 5.5
+    p = np.array([[3.5, 5.0], [3.5, 3.0], [5.5, 3.0], [5.5, 5.0]])
+    qp = CbfQp(polygon_params([convex_polygon(core)]))
+    rows = qp.constraint_rows(p)
+    a = rows.A[qp.row_polygons, :8]
+    assert not np.allclose(a[0], a[1])
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        u = rng.uniform(-1, 1, (4, 2))
+        step = 1e-7
+        one_sided = (float(brute_sd(p + step * u, core)[0]) - float(brute_sd(p, core)[0])) / step
+        assert min(-(a[0] @ u.ravel()), -(a[1] @ u.ravel())) == pytest.approx(one_sided, abs=1e-5)
+
+
+def test_vehicle_polygon_rows_are_the_point_distance_derivative() -> None:
+    r_v = 0.17
+    qp = CbfQp(polygon_params([convex_polygon(BOX)], vehicle_radius=r_v))
+    rng = np.random.default_rng(5)
+    rows_of = slice(qp.row_vehicles.stop, qp.row_box.start)
+    for p in near_states(rng, BOX, 15, 0.3, 1.5):
+        rows = qp.constraint_rows(p)
+        a = rows.A[rows_of, :8]
+        assert a.shape[0] == 4
+        h_expected = brute_point_sd(p, BOX) - r_v
+        np.testing.assert_allclose(qp.families[-2].h, h_expected, atol=1e-12)
+        u = rng.uniform(-1, 1, (4, 2))
+        deriv = (brute_point_sd(p + FD_EPS * u, BOX) - brute_point_sd(p - FD_EPS * u, BOX)) / (
+            2 * FD_EPS)
+        np.testing.assert_allclose(-(a @ u.ravel()), deriv, atol=1e-6)
+
+
+def test_polygon_row_bounds() -> None:
+    """Upper bounds: min(gamma h^3 + kappa h, box cap, (h - c(h + r_o) - e_p) / T)
+    with h from the brute force, the c of sampled_data's docstring written out."""
+    margin, kappa = 0.15, 1.5
+    prm = polygon_params([convex_polygon(BOX).inflated(margin)], sampled_data_period=T,
+                         barrier_linear_gain=kappa)
+    qp = CbfQp(prm)
+    V, dd = math.sqrt(2.0), 2 * math.sqrt(2.0)
+    omega = dd / (D - T * dd)
+    for p in near_states(np.random.default_rng(6), BOX, 15, 0.0 + margin, 0.8 + margin, margin):
+        rows = qp.constraint_rows(p)
+        h = float(brute_sd(p, BOX)[0]) - margin
+        r = h + margin
+        e_p = ZohBounds.for_box(1.0, D, T).projection_allowance(float(np.linalg.norm(p[0] - p[2])))
+        c = T * T * (omega * omega * (r + T * V) / 2 + omega * V) + e_p
+        for row in range(qp.row_polygons.start, qp.row_polygons.stop):
+            cap = np.abs(rows.A[row, :8]).sum() + 1.0
+            expected = min(prm.gamma * h ** 3 + kappa * h, cap, (h - c) / T)
+            assert rows.upper[row] == pytest.approx(expected, rel=1e-9, abs=1e-9)
+
+
+# ---------------------------------------------------------------- sampled data
+
+
+def segment_min(p: np.ndarray, u: np.ndarray, period: float, core: np.ndarray,
+                points: int = 401) -> float:
+    """Brute force: min of brute_sd over a grid of the held segment p + t u."""
+    t = np.linspace(0.0, period, points)
+    return float(brute_sd(p[None] + t[:, None, None] * u[None], core).min())
+
+
+def test_certified_scale_keeps_every_polygon_barrier() -> None:
+    """Random states near a box (margin 0.1) and random inputs: the input scaled by
+    safe_input_scale keeps the inflated barrier >= min(h(0), 0) on the whole period
+    (brute force on a grid, with the grid's Lipschitz allowance)."""
+    margin = 0.1
+    obstacle = convex_polygon(BOX).inflated(margin)
+    rng = np.random.default_rng(7)
+    scaled = 0
+    period = 0.05  # longer than the control period: sharper test of the bound
+    for p in near_states(rng, BOX, 150, margin - 0.002, margin + 0.05):
+        u = rng.uniform(-1, 1, (4, 2))
+        alpha = safe_input_scale(p, u, period, np.zeros((0, 2)), np.zeros(0), projection=False,
+                                 polygons=(obstacle,))
+        scaled += alpha < 1.0
+        h0 = float(brute_sd(p, BOX)[0]) - margin
+        lipschitz = float(np.abs(alpha * u).sum(axis=1).max()) * period / 400
+        assert segment_min(p, alpha * u, period, BOX) - margin >= min(h0, 0.0) - lipschitz - 1e-12
+    assert scaled > 10  # the bound was exercised
+
+
+def test_unscaled_input_can_cut_the_box_so_the_certificate_matters() -> None:
+    """The certificate is not vacuous: among the random inputs of the test above some
+    cross the boundary between samples when they are not scaled."""
+    margin = 0.1
+    rng = np.random.default_rng(7)
+    crossed = 0
+    for p in near_states(rng, BOX, 150, margin - 0.002, margin + 0.05):
+        u = rng.uniform(-1, 1, (4, 2))
+        crossed += segment_min(p, u, 0.05, BOX) - margin < 0
+    assert crossed > 10
+
+
+def test_swept_polygon_clearance_equals_brute_force() -> None:
+    rng = np.random.default_rng(8)
+    period = 0.5
+    core = box((6.0, 4.0), (1.0, 0.6), 0.7)
+    obstacle = convex_polygon(core)
+    states = near_states(rng, core, 60, 0.0, 0.6)
+    p = np.array(states)
+    u = rng.uniform(-1, 1, p.shape)
+    swept = swept_polygon_clearance(p, u, period, obstacle)
+    for k in range(len(states)):
+        grid = segment_min(p[k], u[k], period, core, points=4001)
+        lipschitz = float(np.abs(u[k]).sum(axis=1).max()) * period / 4000
+        if grid > 0:
+            assert swept[k] <= grid + 1e-9
+            assert swept[k] >= grid - lipschitz
+        else:  # the segment reaches the box: a non-positive value is all the metric needs
+            assert swept[k] <= lipschitz
+    inflated = swept_polygon_clearance(p, u, period, obstacle.inflated(0.2))
+    np.testing.assert_allclose(inflated, swept - 0.2, atol=1e-12)
+
+
+# ---------------------------------------------------------------- runs
+
+
+def scenario(obstacles: list[dict], duration: float):
+    return parse_scenario({
+        "name": "polygon-test",
+        "formation": {"positions": START, "altitude": 1.5},
+        "target": {"position": [10.0, 4.0], "standoff_radius": math.sqrt(2.0)},
+        "obstacles": obstacles, "sim": {"duration": duration}})
+
+
+WALL_WITH_DOOR = [  # a wall at x = 5.5..6 with a 2.2 m door around y = 4
+    {"type": "box", "center": [5.75, 0.4], "size": [0.5, 5.0], "yaw": 0.0},
+    {"type": "box", "center": [5.75, 7.6], "size": [0.5, 5.0], "yaw": 0.0},
+]
+ROTATED_BOXES = [
+    {"type": "box", "center": [5.5, 6.3], "size": [0.8, 0.8], "yaw": 0.5},
+    {"type": "box", "center": [6.0, 1.6], "size": [1.0, 0.7], "yaw": -0.3},
+    {"type": "box", "center": [7.6, 5.4], "size": [0.6, 0.6], "yaw": 0.9},
+    {"type": "box", "center": [7.6, 2.4], "size": [0.6, 0.6], "yaw": 0.2},
+    {"center": [4.3, 1.2], "radius": 0.4},
+]
+
+
+def independent_clearances(log, s) -> tuple[np.ndarray, np.ndarray]:
+    """(at samples (M,), between samples (M,)): brute force over every sample and
+    a 20-point grid of every held segment (ZOH: p + t u before the projection)."""
+    cores = [np.array(o.vertices) for o in s.polygon_obstacles]
+    disc = [(np.array(o.center), o.radius) for o in s.obstacles]
+    period = 1.0 / s.guidance.control_rate
+    t = np.linspace(0.0, period, 20)
+    segments = (log.p[:-1, None] + t[None, :, None, None] * log.u[:-1, None]).reshape(-1, 4, 2)
+    at, between = [], []
+    for c, r in disc:  # a disc: the ring's signed distance to its centre minus r
+        at.append(ring_point_sd(log.p, c).min() - r)
+        between.append(ring_point_sd(segments, c).min() - r)
+    for core in cores:
+        at.append(brute_sd(log.p, core).min())
+        between.append(brute_sd(segments, core).min())
+    return np.array(at), np.array(between)
+
+
+@pytest.mark.parametrize("obstacles, arrival_by", [(WALL_WITH_DOOR, 60.0), (ROTATED_BOXES, 60.0)],
+                         ids=["wall-with-door", "rotated-boxes"])
+def test_kinematic_run_through_polygons_is_safe_and_arrives(obstacles, arrival_by) -> None:
+    s = scenario(obstacles, arrival_by)
+    log = run_kinematic(s)
+    metrics = compute_metrics(log, s)
+    at, between = independent_clearances(log, s)
+    order = s.obstacles + s.polygon_obstacles
+    assert len(metrics["obstacle_clearance_min_m"]) == len(order)
+    assert np.all(at > 0) and np.all(between > 0)
+    np.testing.assert_allclose(metrics["obstacle_clearance_min_m"], at, atol=1e-6)
+    assert np.all(np.array(metrics["intersample_clearance_min_m"]) > 0)
+    # The exact sweep is at most the sampled minimum and at most the grid.
+    assert np.all(np.array(metrics["intersample_clearance_min_m"])
+                  <= np.minimum(at, between) + 1e-9)
+    assert metrics["converged"] and metrics["qp_failures"] == 0
+
+
+def test_door_too_narrow_holds_the_formation_safely() -> None:
+    """A 1.0 m door is narrower than the ring can get (diag >= delta_min = 1 m, edges
+    2 m): no route, so no convergence, and still no contact."""
+    wall = [{"type": "box", "center": [5.75, 0.75], "size": [0.5, 5.5], "yaw": 0.0},
+            {"type": "box", "center": [5.75, 7.25], "size": [0.5, 5.5], "yaw": 0.0}]
+    s = scenario(wall, 25.0)
+    log = run_kinematic(s)
+    metrics = compute_metrics(log, s)
+    at, between = independent_clearances(log, s)
+    assert np.all(at > 0) and np.all(between > 0)
+    assert not metrics["converged"]
+
+
+def test_metrics_order_and_intersample_on_a_crafted_log() -> None:
+    """obstacle_clearances: discs then polygons, each equal to the brute force;
+    intersample_clearances finds a dip between samples that the samples miss."""
+    s = scenario([{"type": "box", "center": [6.0, 4.0], "size": [1.0, 1.0], "yaw": 0.0},
+                  {"center": [6.0, 8.0], "radius": 0.5}], 1.0)
+    from mjsim.runlog import RunLog
+
+    # The ring's top-right vertex q passes the box's lower-left corner (5.5, 3.5) on
+    # the line x + y = 8.8 within one period: 0.5 m from the box at both samples,
+    # 0.2 / sqrt(2) m at the corner.
+    q = np.array([5.0, 3.8])
+    p0 = q + np.array([[-2.0, 0.0], [-2.0, -2.0], [0.0, -2.0], [0.0, 0.0]])
+    u = np.tile([[80.0, -80.0]], (4, 1))
+    p = np.stack([p0, p0 + 0.01 * u])
+    log = RunLog(mode="kinematic", t=np.array([0.0, 0.01]), p=p, u=np.stack([u, u]),
+                 h_obstacle=np.zeros((2, 1)), h_shape=np.ones(2), lambda_point=np.zeros((2, 1, 2)),
+                 slack=np.zeros((2, 2)), qp_fallback=np.zeros(2, dtype=bool), extra={},
+                 events=[], wall_time_s=0.0)
+    clear = obstacle_clearances(p, s)
+    assert clear.shape == (2, 2)
+    core = box((6.0, 4.0), (1.0, 1.0), 0.0)
+    np.testing.assert_allclose(clear[:, 1], brute_sd(p, core), atol=1e-12)
+    assert clear[0, 0] == pytest.approx(float(np.linalg.norm(p0 - [6.0, 8.0], axis=1).min()
+                                              ) - 0.5, abs=1e-12)
+    np.testing.assert_allclose(clear[:, 1], 0.5, atol=1e-12)
+    between = intersample_clearances(log, s)
+    assert between[1] == pytest.approx(0.2 / math.sqrt(2.0), abs=1e-9)
+
+
+def test_cli_prints_scenario_notes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from mjsim.cli import main
+
+    shifted = [[x + (4e-4 if k == 0 else 0.0), y] for k, (x, y) in enumerate(START)]
+    text = (f"name = \"noted\"\n[formation]\npositions = {shifted}\n"
+            "[target]\nposition = [10.0, 4.0]\nstandoff_radius = 1.4142135623730951\n")
+    path = tmp_path / "noted.toml"
+    path.write_text(text, encoding="utf-8")
+    from mjsim.scenario import load_scenario
+
+    notes = load_scenario(path).notes
+    assert notes
+    main(["kinematic", str(path), "--out", str(tmp_path / "out"), "--duration", "0.05"])
+    err = capsys.readouterr().err.splitlines()
+    assert err[: len(notes)] == [f"note: {n}" for n in notes]  # first, before any work
