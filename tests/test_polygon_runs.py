@@ -381,3 +381,26 @@ def test_cli_prints_scenario_notes(tmp_path: Path, capsys: pytest.CaptureFixture
     main(["kinematic", str(path), "--out", str(tmp_path / "out"), "--duration", "0.05"])
     err = capsys.readouterr().err.splitlines()
     assert err[: len(notes)] == [f"note: {n}" for n in notes]  # first, before any work
+
+
+def test_physics_step_clearance_covers_polygons() -> None:
+    """The per-physics-step clearance (minimum over each period's steps, then the
+    final state) over discs then polygons, against the brute force."""
+    from mjsim.physics import _step_clearance
+
+    s = scenario([{"type": "box", "center": [6.0, 4.0], "size": [1.0, 0.6], "yaw": 0.3},
+                  {"center": [6.0, 8.0], "radius": 0.5}], 1.0)
+    rng = np.random.default_rng(11)
+    periods, substeps = 6, 5
+    step_xy = np.array(near_states(rng, np.array(s.polygon_obstacles[0].vertices),
+                                   periods * substeps, 0.0, 1.0)).reshape(periods, substeps, 4, 2)
+    final = step_xy[-1, -1] + 0.01
+    clear = _step_clearance(step_xy, final, s)
+    core = np.array(s.polygon_obstacles[0].vertices)
+    expected_box = np.r_[brute_sd(step_xy.reshape(-1, 4, 2), core).reshape(periods, substeps).min(1),
+                         brute_sd(final, core)]
+    expected_disc = np.r_[(ring_point_sd(step_xy.reshape(-1, 4, 2), np.array([6.0, 8.0]))
+                           .reshape(periods, substeps).min(1)),
+                          ring_point_sd(final[None], np.array([6.0, 8.0]))] - 0.5
+    np.testing.assert_allclose(clear[:, 0], expected_disc, atol=1e-12)
+    np.testing.assert_allclose(clear[:, 1], expected_box, atol=1e-12)
