@@ -54,7 +54,7 @@ import scipy.sparse as sp
 from scipy.linalg.lapack import dposv as _dposv
 
 from controllers.cbf_rows import (
-    EDGE_RHS_FLUSH,
+    EDGE_RHS_FLUSH,  # noqa: F401  (re-exported: mjsim.bench_qp, tests)
     BoxRows,
     ClfCircleRows,
     ClfTargetRows,
@@ -343,6 +343,7 @@ class CbfQp:
         if fixed != sorted(fixed):
             raise AssertionError("families with fixed bounds must come last")
         self._filled_families = [f for f in self.families if f.fixed_bounds is None]
+        self._fills = [f.fill for f in self._filled_families]
         self._num_state_rows = sum(f.num_rows for f in self._filled_families)
         """Rows whose bound _assemble writes (the leading ones)."""
         self._ring = RingFloats()
@@ -429,8 +430,8 @@ class CbfQp:
         relaxed.clear()
         vals: list[float] = []
         upper: list[float] = []
-        for family in self._filled_families:
-            family.fill(ring, vals, upper, relaxed)
+        for fill in self._fills:
+            fill(ring, vals, upper, relaxed)
         self._A_flat[self._fill_flat] = vals
         self._upper[: self._num_state_rows] = upper
         rhs = upper[: self._num_equality]

@@ -295,8 +295,10 @@ class DiscObstacleRows(RowFamily):
                      -w[2] * nx, -w[2] * ny, -w[3] * nx, -w[3] * ny)
             # The weights sum to 1, so |A_r|_1 = |nx| + |ny|.
             bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
-            if zoh is not None:
-                bound = _sampled(bound, h - zoh.rotation_margin(dist) - e_p, zoh.period, relaxed)
+            if zoh is not None:  # _sampled, inlined (the paper's hot loop)
+                sampled = (h - zoh.rotation_margin(dist) - e_p) / zoh.period
+                relaxed.append(min(bound, max(sampled, 0.0)))
+                bound = min(bound, sampled)
             upper.append(bound)
         self.block, self.h = lam, hs
 
@@ -354,8 +356,10 @@ class VehicleDiscRows(RowFamily):
                 hs[row] = h
                 row += 1
                 bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
-                if zoh is not None:
-                    bound = _sampled(bound, h - e_p, zoh.period, relaxed)
+                if zoh is not None:  # _sampled, inlined
+                    sampled = (h - e_p) / zoh.period
+                    relaxed.append(min(bound, max(sampled, 0.0)))
+                    bound = min(bound, sampled)
                 upper.append(bound)
 
     def differentiated(self, p):

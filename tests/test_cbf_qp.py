@@ -644,7 +644,8 @@ def test_every_family_differentiates_its_own_function(which: str, params: QpPara
     assert covered == 15 * qp.num_rows
 
 
-def monolithic_rows(p: np.ndarray, prm: QpParams) -> tuple[list[float], list[float], list[float]]:
+def monolithic_rows(p: np.ndarray, prm: QpParams
+                    ) -> tuple[list[float], list[float], list[float]]:
     """The rows' variable values (fill order), upper bounds and relaxed bounds of the
     single-loop assembly CbfQp had before its rows were split into families, written
     out here operation for operation: the families must reproduce it bit for bit

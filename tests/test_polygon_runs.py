@@ -47,7 +47,8 @@ def brute_sd(p: np.ndarray, core: np.ndarray) -> np.ndarray:
     b, b_next = core, np.roll(core, -1, axis=0)
     ring_to_core = _point_segment(a[:, :, None], b[None, None], b_next[None, None])  # (N, 4, K)
     core_to_ring = _point_segment(b[None, :, None], a[:, None], a_next[:, None])  # (N, K, 4)
-    gap = np.minimum(ring_to_core.reshape(n_rows, -1).min(1), core_to_ring.reshape(n_rows, -1).min(1))
+    gap = np.minimum(ring_to_core.reshape(n_rows, -1).min(1),
+                     core_to_ring.reshape(n_rows, -1).min(1))
     # Separating axes: the edge normals of both polygons.
     ea = a_next - a
     axes = np.concatenate([np.stack([ea[..., 1], -ea[..., 0]], -1),
@@ -397,8 +398,8 @@ def test_physics_step_clearance_covers_polygons() -> None:
     final = step_xy[-1, -1] + 0.01
     clear = _step_clearance(step_xy, final, s)
     core = np.array(s.polygon_obstacles[0].vertices)
-    expected_box = np.r_[brute_sd(step_xy.reshape(-1, 4, 2), core).reshape(periods, substeps).min(1),
-                         brute_sd(final, core)]
+    every = brute_sd(step_xy.reshape(-1, 4, 2), core).reshape(periods, substeps)
+    expected_box = np.r_[every.min(1), brute_sd(final, core)]
     expected_disc = np.r_[(ring_point_sd(step_xy.reshape(-1, 4, 2), np.array([6.0, 8.0]))
                            .reshape(periods, substeps).min(1)),
                           ring_point_sd(final[None], np.array([6.0, 8.0]))] - 0.5
