@@ -377,3 +377,101 @@ def test_qp_fallback_in_the_measured_loop_sends_hover_and_holds_the_integral(
     # Before the gap the command carried a non-zero integral, after it resumes.
     assert np.abs(log.extra["v_cmd"][149] - log.u[149]).max() > 0
     assert np.abs(log.extra["v_cmd"][155] - log.u[155]).max() > 0
+
+
+# ---------------------------------------------------------------- payload compensation and
+# flight metrics on the MuJoCo plant (the feedforward is what carries the payload here)
+
+HOVER_AT_TARGET = {
+    "name": "hover",
+    "formation": {"positions": [[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]]},
+    # The square already on its standoff circle: the QP asks for (almost) nothing.
+    # 1 um off the centroid, because the scene's chase camera looks from the start
+    # towards the target and has no direction when the two coincide.
+    "target": {"position": [2.0, 4.000001], "standoff_radius": 2 ** 0.5},
+    "obstacles": [],
+}
+HOVER_S = 4.0
+"""Long enough for the altitude loop to settle: with "none" its poles are the
+roots of s^2 + m / (m + m_s) (k_dz s + k_pz), -4 +- 2j 1/s at 1 kg and
+-3.3 +- 2.4j 1/s at 2 kg, so the transient is below 1e-5 of the sag at 4 s."""
+
+SAG_TOL_M = 1e-6
+"""The formation hangs symmetrically (each vehicle carries exactly a quarter
+of the ring, its hardpoint below its centre of mass), so the steady sag is
+the analytic one up to the residual transient (~1e-8 m) and the
+soft loop-closure constraints' compliance (measured 2e-8 m at 1 kg)."""
+
+
+@pytest.mark.parametrize("payload_mass", [1.0, 2.0])
+def test_payload_feedforward_cancels_the_analytic_sag(payload_mass: float) -> None:
+    """Without compensation the altitude loop meets each vehicle's payload share m_s =
+    M / 4 with a steady error m_s g / (m k_pz) (controllers/flight.py: m_ff = m); with
+    feedforward m_ff = m + m_s and the error vanishes. Both on the MuJoCo plant, where
+    the share is carried through the booms and ball joints."""
+    from mjsim.scenario import parse_scenario
+
+    scenario = parse_scenario(HOVER_AT_TARGET)
+    k_pz = scenario.flight.altitude_kp
+    sag = payload_mass / 4 * 9.81 / (QuadrotorParams().mass * k_pz)  # 0.098 m per kg
+    altitude = scenario.formation.altitude
+    runs = {}
+    for compensation in ("none", "feedforward"):
+        log = run_physics(scenario, PhysicsOptions(duration=HOVER_S, payload_mass=payload_mass,
+                                                   compensation=compensation,
+                                                   record_state=False))
+        runs[compensation] = (log, compute_metrics(log, scenario))
+    log, metrics = runs["none"]
+    np.testing.assert_allclose(log.extra["hardpoints"][-1, :, 2], altitude - sag, rtol=0,
+                               atol=SAG_TOL_M)
+    # The weight is a step at t = 0 into s^2 + r (k_dz s + k_pz), r = m / (m + m_s):
+    # the worst error is the sag times the second-order peak 1 + exp(-pi z / sqrt(1 - z^2))
+    # (0.19 % overshoot at 1 kg, 1.2 % at 2 kg). The swinging booms add ~1e-4 of it.
+    r = QuadrotorParams().mass / (QuadrotorParams().mass + payload_mass / 4)
+    zeta = r * scenario.flight.altitude_kd / (2 * np.sqrt(r * k_pz))
+    peak = sag * (1 + np.exp(-np.pi * zeta / np.sqrt(1 - zeta**2)))
+    assert metrics["altitude_error_max_m"] == pytest.approx(peak, rel=2e-3)
+    log, metrics = runs["feedforward"]
+    assert metrics["altitude_error_max_m"] <= SAG_TOL_M
+    for log, metrics in runs.values():
+        assert np.abs(log.p - log.p[0]).max() < 1e-4  # it really hovered in place
+        assert metrics["collisions"] == 0 and metrics["rotor_saturation_fraction"] == 0.0
+
+
+ALTITUDE_ERROR_BOUND_M = 0.049
+"""Default paper run, 1 kg, feedforward: half the analytic sag of an
+uncompensated share, 0.25 kg x 9.81 / (1 kg x 25 1/s^2) / 2. The feedforward
+cancels the static share; what is left is the boom forces' vertical part in
+manoeuvres (measured 0.024 m over 12 s). Without the feedforward the sag alone
+(0.098 m) breaks it (measured 0.121 m)."""
+
+TRACKING_RMS_BOUND_MPS = 0.85
+"""rms of |v - v_cmd| over the 12 s run, measured 0.78 m/s. The QP is a relay
+for the first ~4 s (README): its y-command switches between +-u_max every
+~0.5 s, a 2 m/s step that takes the tilt-limited vehicle (g tan 0.6 =
+6.7 m/s^2) ~0.3 s and an overshoot to follow, so that phase contributes
+1.1-1.35 m/s; afterwards 0.27-0.43 m/s. The bound sits below 0.88 m/s, the
+rms of the command itself (the error of vehicles that did not follow at all)."""
+
+SATURATION_BOUND = 0.01
+"""Fraction of rotor-steps whose exact allocation left [0, 10.5] N, measured
+0.49 % over 12 s: a few milliseconds at each switch of the relay, where the
+attitude loop asks for a tilt reversal (a torque of J k_p 0.6 rad = 1.1 N m,
+more than the hover thrust of 3.1 N per rotor can give on the 0.053 m arms
+without a rotor going below 0). Outside the relay phase nothing saturates."""
+
+ROTOR_REACH_AT_TILT_LIMIT_M = 0.14
+"""Rotor tips reach 0.12 m from the hardpoint's vertical, 0.14 m at the tilt
+limit: a hardpoint clearance above this means no rotor can touch."""
+
+
+def test_paper_short_run_flight_metrics_meet_their_bounds(paper_short_run) -> None:
+    scenario, log, metrics = paper_short_run
+    assert metrics["compensation"] == "feedforward" and metrics["payload_mass_kg"] == 1.0
+    assert metrics["altitude_error_max_m"] <= ALTITUDE_ERROR_BOUND_M
+    assert metrics["tracking_error_rms_mps"] <= TRACKING_RMS_BOUND_MPS
+    command_rms = float(np.sqrt(np.mean(np.sum(log.extra["v_cmd"] ** 2, axis=2))))
+    assert metrics["tracking_error_rms_mps"] < command_rms
+    assert 0.0 < metrics["rotor_saturation_fraction"] <= SATURATION_BOUND
+    assert min(metrics["hardpoint_clearance_min_m"]) >= ROTOR_REACH_AT_TILT_LIMIT_M
+    assert len(metrics["hardpoint_clearance_min_m"]) == len(scenario.obstacles)
