@@ -317,3 +317,64 @@ def test_bad_input_exits_2_with_one_line_before_any_work(tmp_path: Path, capsys,
     assert captured.err == message + "\n"
     assert captured.out == ""
     assert not (out / "metrics.json").exists() and not (out / "log.npz").exists()
+
+
+# ---------------------------------------------------------------- the decision table
+
+SAFE_FINISHED = {"unstable": False, "collisions": 0, "obstacle_clearance_min_m": [0.1, 0.2],
+                 "altitude_error_max_m": 0.02, "deadlock": False, "deadlock_time_s": None,
+                 "converged": True}
+
+
+def outcome(**changes: Any) -> dict[str, Any]:
+    return {**SAFE_FINISHED, **changes}
+
+
+# (case, metrics, status, status with --allow-unsafe): the README's table, worst first:
+# unstable (5) before unsafe (3) before deadlock (4); --allow-unsafe only waives 3.
+DECISIONS = [
+    ("arrived", outcome(), EXIT_OK, EXIT_OK),
+    ("not-arrived", outcome(converged=False), EXIT_OK, EXIT_OK),
+    ("no-obstacles", outcome(obstacle_clearance_min_m=[]), EXIT_OK, EXIT_OK),
+    ("one-contact", outcome(collisions=1), EXIT_UNSAFE, EXIT_OK),
+    ("negative-clearance", outcome(obstacle_clearance_min_m=[0.3, -1e-9]), EXIT_UNSAFE,
+     EXIT_OK),
+    ("zero-clearance", outcome(obstacle_clearance_min_m=[0.0]), EXIT_UNSAFE, EXIT_OK),
+    ("between-samples", outcome(intersample_clearance_min_m=[-0.01]), EXIT_UNSAFE, EXIT_OK),
+    ("altitude-lost", outcome(altitude_error_max_m=0.26), EXIT_UNSAFE, EXIT_OK),
+    ("altitude-held", outcome(altitude_error_max_m=0.25), EXIT_OK, EXIT_OK),
+    ("deadlock", outcome(deadlock=True, deadlock_time_s=12.345, converged=False), EXIT_STUCK,
+     EXIT_STUCK),
+    ("unsafe-deadlock", outcome(deadlock=True, deadlock_time_s=12.0, collisions=4),
+     EXIT_UNSAFE, EXIT_STUCK),
+    ("unstable", outcome(unstable=True), EXIT_UNSTABLE, EXIT_UNSTABLE),
+    ("unstable-unsafe-deadlock", outcome(unstable=True, collisions=2, deadlock=True,
+                                         deadlock_time_s=3.0), EXIT_UNSTABLE, EXIT_UNSTABLE),
+    ("kinematic-keys-only", {k: v for k, v in outcome().items()
+                             if k not in ("unstable", "collisions", "altitude_error_max_m")},
+     EXIT_OK, EXIT_OK),
+]
+
+
+@pytest.mark.parametrize("metrics, status, allowed", [c[1:] for c in DECISIONS],
+                         ids=[c[0] for c in DECISIONS])
+def test_decision_table(capsys, metrics: dict[str, Any], status: int, allowed: int) -> None:
+    """``_exit_status`` on metrics dicts against the README's table, and what it says."""
+    from mjsim.cli import _exit_status
+
+    assert _exit_status(dict(metrics), allow_unsafe=False) == status
+    err = capsys.readouterr().err
+    assert _exit_status(dict(metrics), allow_unsafe=True) == allowed
+    err_allowed = capsys.readouterr().err
+    unsafe_line = ("error: safety violated (collision or negative obstacle clearance); "
+                   "pass --allow-unsafe to accept\n")
+    deadlock_line = ("error: run not successful: deadlock detected at t = "
+                     f"{metrics['deadlock_time_s'] or 0:.2f} s\n")
+    note_line = ("note: the formation has not reached the standoff circle within the run "
+                 "(no deadlock detected; try a longer --duration)\n")
+    expected = {EXIT_UNSAFE: unsafe_line, EXIT_STUCK: deadlock_line, EXIT_UNSTABLE: ""}
+    for code, text in ((status, err), (allowed, err_allowed)):
+        if code == EXIT_OK:
+            assert text == ("" if metrics["converged"] else note_line)
+        else:
+            assert text == expected[code]

@@ -139,6 +139,53 @@ def signed_clearance(p: np.ndarray, cx: float, cy: float, radius: float) -> floa
     return (-distance if winding_number(cx, cy, p) != 0 else distance) - radius
 
 
+CONVERGENCE_M = 0.1
+"""README: "converged: both final errors below 0.1 m"."""
+
+
+def core_metrics_by_loops(log: RunLog, scenario: Scenario) -> dict[str, Any]:
+    """The keys both runners write, from the log by loops (README, "Metrics schema")."""
+    p, target, radius = log.p, scenario.target.position, scenario.target.standoff_radius
+    diag13 = [math.dist(q[0], q[2]) for q in p]
+    diag24 = [math.dist(q[1], q[3]) for q in p]
+    final = p[-1]
+    centroid = (sum(x for x, _ in final) / 4, sum(y for _, y in final) / 4)
+    distances = [math.dist(q, target) for q in final]
+    centroid_error = math.dist(centroid, target)
+    standoff_error = max(abs(r - radius) for r in distances)
+    g = scenario.guidance
+    expected = {
+        "mode": log.mode, "scenario": scenario.name, "duration_s": float(log.t[-1]),
+        "wall_time_s": log.wall_time_s,
+        "diag13_min_m": min(diag13), "diag13_max_m": max(diag13),
+        "diag24_min_m": min(diag24), "diag24_max_m": max(diag24),
+        "obstacle_clearance_min_m": [
+            min(signed_clearance(q, *o.center, o.radius) for q in p) for o in scenario.obstacles],
+        "control_inf_norm_max_mps": max(abs(c) for u in log.u for v in u for c in v),
+        "final_centroid_m": list(centroid), "final_target_distance_m": distances,
+        "final_centroid_error_m": centroid_error, "final_standoff_error_m": standoff_error,
+        "qp_failures": sum(bool(f) for f in log.qp_fallback),
+        "shape_in_bounds": g.delta_min <= min(diag13) and max(diag13) <= g.delta_max,
+        "converged": centroid_error < CONVERGENCE_M and standoff_error < CONVERGENCE_M,
+    }
+    if "edge_projection_m" in log.extra:
+        expected["edge_projection_max_m"] = max(log.extra["edge_projection_m"])
+    return expected
+
+
+def assert_metrics_match(metrics: dict[str, Any], expected: dict[str, Any]) -> None:
+    """Floats (and lists of them) to LENGTH_TOL_M, everything else exactly."""
+    for key, value in expected.items():
+        if isinstance(value, bool) or isinstance(value, (int, str)):
+            assert metrics[key] == value and type(metrics[key]) is type(value), key
+        elif isinstance(value, list):
+            np.testing.assert_allclose(metrics[key], value, rtol=0, atol=LENGTH_TOL_M,
+                                       err_msg=key)
+            assert len(metrics[key]) == len(value), key
+        else:
+            assert metrics[key] == pytest.approx(value, abs=LENGTH_TOL_M), key
+
+
 # ---------------------------------------------------------------- replay of the rotor commands
 
 
@@ -367,32 +414,15 @@ def test_edge_drift_matches_a_loop_at_every_sample(flights, name: str) -> None:
 @pytest.mark.parametrize("name", FLIGHTS)
 def test_shape_control_and_final_state_match_loops(flights, name: str) -> None:
     flight = flights[name]
-    log, metrics, scenario = flight.log, flight.metrics, flight.scenario
-    diag13 = [math.dist(p[0], p[2]) for p in log.p]
-    diag24 = [math.dist(p[1], p[3]) for p in log.p]
-    assert metrics["diag13_min_m"] == pytest.approx(min(diag13), abs=LENGTH_TOL_M)
-    assert metrics["diag13_max_m"] == pytest.approx(max(diag13), abs=LENGTH_TOL_M)
-    assert metrics["diag24_min_m"] == pytest.approx(min(diag24), abs=LENGTH_TOL_M)
-    assert metrics["diag24_max_m"] == pytest.approx(max(diag24), abs=LENGTH_TOL_M)
-    assert metrics["control_inf_norm_max_mps"] == max(abs(c) for u in log.u for v in u for c in v)
-    target = scenario.target.position
-    final = log.p[-1]
-    centroid = (sum(x for x, _ in final) / 4, sum(y for _, y in final) / 4)
-    np.testing.assert_allclose(metrics["final_centroid_m"], centroid, rtol=0, atol=LENGTH_TOL_M)
-    distances = [math.dist(q, target) for q in final]
-    np.testing.assert_allclose(metrics["final_target_distance_m"], distances, rtol=0,
-                               atol=LENGTH_TOL_M)
-    assert metrics["final_centroid_error_m"] == pytest.approx(math.dist(centroid, target),
-                                                              abs=LENGTH_TOL_M)
-    radius = scenario.target.standoff_radius
-    assert metrics["final_standoff_error_m"] == pytest.approx(
-        max(abs(r - radius) for r in distances), abs=LENGTH_TOL_M)
-    assert metrics["qp_failures"] == int(sum(bool(f) for f in log.qp_fallback)) == 0
-    assert metrics["duration_s"] == pytest.approx(
+    expected = core_metrics_by_loops(flight.log, flight.scenario)
+    del expected["wall_time_s"]  # not kept in log.npz (RunLog.load gives 0.0)
+    assert flight.metrics["wall_time_s"] > 0
+    assert_metrics_match(flight.metrics, expected)
+    assert expected["qp_failures"] == 0
+    assert expected["duration_s"] == pytest.approx(
         DEFAULT_RUN_S if flight.with_safety else PAPER_EXACT_RUN_S, abs=1e-9)
-    assert metrics["converged"] is False and metrics["deadlock"] is False  # still on its way
-    assert metrics["shape_in_bounds"] is (scenario.guidance.delta_min <= min(diag13)
-                                          and max(diag13) <= scenario.guidance.delta_max)
+    assert expected["converged"] is False and flight.metrics["deadlock"] is False  # en route
+    assert expected["shape_in_bounds"] is True
 
 
 @pytest.mark.parametrize("name", FLIGHTS)
@@ -489,7 +519,7 @@ def synthetic_log(p: np.ndarray, rate: float = 100.0, seed: int = 0,
     log = RunLog(mode="physics" if physics else "kinematic", t=t, p=p,
                  u=rng.uniform(-1, 1, (n, 4, 2)), h_obstacle=np.zeros((n, 3)),
                  h_shape=np.zeros(n), lambda_point=np.zeros((n, 3, 2)), slack=np.zeros((n, 2)),
-                 qp_fallback=rng.random(n) < 0.05)
+                 qp_fallback=rng.random(n) < 0.05, wall_time_s=float(rng.uniform(1, 2)))
     if physics:
         z = 1.5 + rng.normal(0.0, 0.05, (n, 4, 1))
         log.extra.update({
@@ -500,7 +530,7 @@ def synthetic_log(p: np.ndarray, rate: float = 100.0, seed: int = 0,
             "unstable": np.array(0), "payload_mass_kg": np.array(2.5),
             "altitude_ref_m": np.array(1.5), "compensation": np.array("none"),
             "with_safety": np.array(1), "guidance_input": np.array("reference"),
-            "flight_kernel": np.array("numpy"),
+            "flight_kernel": np.array("compiled"),
         })
     return log
 
@@ -523,21 +553,106 @@ def sweeping_formation(n: int, seed: int) -> np.ndarray:
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_synthetic_clearances_include_centres_inside_the_polygon(seed: int) -> None:
+@pytest.mark.parametrize("clockwise", [False, True])
+def test_synthetic_clearances_at_every_sample_with_centres_inside(seed: int,
+                                                                  clockwise: bool) -> None:
+    """Every sample's signed clearance, both ring orientations, centres deep inside,
+    near the boundary inside and outside; and every other common key."""
+    from mjsim.metrics import obstacle_clearances
+
     scenario = synthetic_scenario()
     p = sweeping_formation(400, seed)
-    metrics = compute_metrics(synthetic_log(p, seed=seed), scenario)
-    worst = []
-    inside_samples = 0
-    for obstacle in scenario.obstacles:
-        cx, cy = obstacle.center
-        values = [signed_clearance(q, cx, cy, obstacle.radius) for q in p]
-        inside_samples += sum(winding_number(cx, cy, q) != 0 for q in p)
-        worst.append(min(values))
-    np.testing.assert_allclose(metrics["obstacle_clearance_min_m"], worst, rtol=0,
-                               atol=LENGTH_TOL_M)
-    assert worst[0] < -0.5 and inside_samples > 50  # the inside branch is exercised
-    assert worst[1] > 0 and worst[2] > 0
+    if clockwise:
+        p = p[:, ::-1].copy()
+    log = synthetic_log(p, seed=seed)
+    series = obstacle_clearances(p, scenario)
+    assert series.shape == (len(p), len(scenario.obstacles))
+    inside_near_boundary = 0
+    for k, q in enumerate(p):
+        for m, obstacle in enumerate(scenario.obstacles):
+            cx, cy = obstacle.center
+            expected = signed_clearance(q, cx, cy, obstacle.radius)
+            assert series[k, m] == pytest.approx(expected, abs=LENGTH_TOL_M), (k, m)
+            inside = winding_number(cx, cy, q) != 0
+            inside_near_boundary += inside and boundary_distance(q, cx, cy) < 0.2
+    assert inside_near_boundary > 5
+    assert_metrics_match(compute_metrics(log, scenario), core_metrics_by_loops(log, scenario))
+    worst = [min(series[:, m]) for m in range(3)]
+    assert worst[0] < -0.5 and worst[1] > 0 and worst[2] > 0
+
+
+def test_synthetic_run_without_obstacles() -> None:
+    from mjsim.metrics import min_clearance, obstacle_clearances
+
+    scenario = parse_scenario({k: v for k, v in SYNTHETIC.items() if k != "obstacles"})
+    p = sweeping_formation(50, 3)
+    assert obstacle_clearances(p, scenario).shape == (50, 0)
+    for physics in (False, True):
+        metrics = compute_metrics(synthetic_log(p, seed=3, physics=physics), scenario)
+        assert metrics["obstacle_clearance_min_m"] == []
+        assert min_clearance(metrics) == math.inf
+        if physics:
+            assert metrics["hardpoint_clearance_min_m"] == []
+
+
+def test_synthetic_kinematic_log_reports_its_edge_projection() -> None:
+    scenario = synthetic_scenario()
+    p = sweeping_formation(120, 6)
+    log = synthetic_log(p, seed=6)
+    log.extra["edge_projection_m"] = np.random.default_rng(6).uniform(0, 1e-4, len(p))
+    metrics = compute_metrics(log, scenario)
+    assert_metrics_match(metrics, core_metrics_by_loops(log, scenario))
+    assert metrics["edge_projection_max_m"] == max(log.extra["edge_projection_m"])
+
+
+def test_convergence_needs_both_errors_strictly_below_the_tolerance() -> None:
+    """README: "both final errors below 0.1 m". Built so that the centroid error is
+    exactly the float 0.1 (x-coordinates sum to exactly 0.4, y to ~0) while every
+    vehicle is within 0.09 m of the standoff circle of radius 1 about the origin."""
+    mapping = {**SYNTHETIC, "target": {"position": [0.0, 0.0], "standoff_radius": 1.0},
+               "obstacles": []}
+    mapping["formation"] = {"positions": [[3.0, 1.0], [3.0, -1.0], [5.0, -1.0], [5.0, 1.0]]}
+    scenario = parse_scenario(mapping)
+    y = math.sqrt(1 - 0.4**2)
+    final = np.array([[0.4, y], [0.0, -1.0], [0.0, 1.0], [0.0, -y]])
+    p = np.repeat(final[None], 20, axis=0)
+    metrics = compute_metrics(synthetic_log(p), scenario)
+    assert metrics["final_centroid_error_m"] == 0.1
+    assert metrics["final_standoff_error_m"] < 0.09
+    assert metrics["converged"] is False
+    inside = p - [1e-9, 0.0]
+    inside[:-1] += 1.0  # converged at the last sample only
+    metrics = compute_metrics(synthetic_log(inside), scenario)
+    assert metrics["final_centroid_error_m"] < 0.1 and metrics["converged"] is True
+    # The standoff error exactly 0.1 (0.25 - 0.15 is exact in binary) with the
+    # centroid on the target: not converged; a hair inside: converged.
+    scenario = parse_scenario({**mapping, "target": {"position": [0.0, 0.0],
+                                                     "standoff_radius": 0.15}})
+    cross = np.array([[0.25, 0.0], [0.0, -0.25], [-0.25, 0.0], [0.0, 0.25]])
+    metrics = compute_metrics(synthetic_log(np.repeat(cross[None], 20, axis=0)), scenario)
+    assert metrics["final_standoff_error_m"] == 0.1 and metrics["final_centroid_error_m"] == 0
+    assert metrics["converged"] is False
+    closer = np.repeat(cross[None] * (1 - 2**-30), 20, axis=0)
+    assert compute_metrics(synthetic_log(closer), scenario)["converged"] is True
+
+
+def test_shape_in_bounds_includes_its_bounds_and_needs_both() -> None:
+    """shape_in_bounds: delta_min <= |p_13| <= delta_max over the whole run
+    (README, guidance.delta_min / delta_max = 1.0 / 3.87 m), at both bounds exactly."""
+    scenario = synthetic_scenario()
+    g = scenario.guidance
+
+    def ring(diag13: float) -> np.ndarray:  # |p_0 - p_2| exactly diag13 (on the x axis)
+        return np.array([[0.0, 4.0], [diag13 / 2, 3.0], [diag13, 4.0], [diag13 / 2, 5.0]])
+
+    assert math.dist(ring(g.delta_min)[0], ring(g.delta_min)[2]) == g.delta_min
+    assert math.dist(ring(g.delta_max)[0], ring(g.delta_max)[2]) == g.delta_max
+    for diags, inside in (((g.delta_min, g.delta_max), True), ((0.9, 2.0), False),
+                          ((2.0, 3.9), False), ((0.9, 3.9), False), ((1.5, 2.5), True)):
+        p = np.stack([ring(diags[0]), ring(diags[1])])
+        metrics = compute_metrics(synthetic_log(p), scenario)
+        assert metrics["shape_in_bounds"] is inside, diags
+        assert (metrics["diag13_min_m"], metrics["diag13_max_m"]) == diags
 
 
 def test_synthetic_physics_metrics_match_loops() -> None:
@@ -574,7 +689,7 @@ def test_synthetic_physics_metrics_match_loops() -> None:
     # What was flown is passed through as logged.
     assert metrics["collisions"] == 3 and metrics["rotor_saturation_fraction"] == 0.125
     assert metrics["payload_mass_kg"] == 2.5 and metrics["compensation"] == "none"
-    assert metrics["guidance_input"] == "reference" and metrics["flight_kernel"] == "numpy"
+    assert metrics["guidance_input"] == "reference" and metrics["flight_kernel"] == "compiled"
     assert metrics["safety_margins"] is True and metrics["unstable"] is False
     assert metrics["qp_failures"] == int(np.count_nonzero(log.qp_fallback)) > 0
     assert metrics["control_inf_norm_max_mps"] == max(abs(c) for u in log.u for v in u
@@ -672,3 +787,87 @@ def test_no_deadlock_inside_the_standoff_circle_and_convergence() -> None:
                               scenario)
     assert metrics["final_standoff_error_m"] == pytest.approx(0.15 * math.sqrt(2), rel=1e-12)
     assert metrics["converged"] is False
+
+
+def test_synthetic_physics_log_flags_and_old_logs() -> None:
+    """An unstable log is reported unstable; a log written before the compiled
+    kernel existed (no ``flight_kernel``) was flown by numpy."""
+    scenario = synthetic_scenario()
+    log = synthetic_log(sweeping_formation(40, 7), seed=7, physics=True)
+    log.extra["unstable"] = np.array(1)
+    del log.extra["flight_kernel"]
+    metrics = compute_metrics(log, scenario)
+    assert metrics["unstable"] is True and metrics["flight_kernel"] == "numpy"
+    assert_metrics_match(metrics, core_metrics_by_loops(log, scenario))
+
+
+def test_deadlock_on_a_one_sample_hold_and_the_strict_threshold() -> None:
+    """detect_deadlock at its edges: a hold of one sample still detects a formation
+    at rest; "moved less than speed x time" is strict (a displacement of exactly
+    0.25 m against 0.125 m/s x 2 s is motion); a hold longer than the run is never
+    detected."""
+    from mjsim.metrics import detect_deadlock
+
+    t = np.arange(11) * 0.5  # [s], exact binary fractions
+    p = np.repeat(np.array([[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]])[None], 11, axis=0)
+    short = np.ones(11, dtype=bool)
+    assert detect_deadlock(t, p, short, 0.5, 0.01) == 0.5
+    assert detect_deadlock(t, p, short, 5.0, 0.01) == 5.0
+    assert detect_deadlock(t, p, short, 5.5, 0.01) is None  # longer than the run
+    moving = p + (0.125 * t)[:, None, None] * np.array([1.0, 0.0])  # 0.25 m per 2 s
+    assert detect_deadlock(t, moving, short, 2.0, 0.125) is None
+    assert detect_deadlock(t, moving, short, 2.0, 0.125 + 2**-20) == 2.0
+    assert detect_deadlock(t, p, ~short, 2.0, 0.01) is None  # at the target: not a deadlock
+    half = short.copy()
+    half[:3] = False  # short from t = 1.5 s on: the window must be short at both ends
+    assert detect_deadlock(t, p, half, 2.0, 0.01) == 3.5
+
+    # Through compute_metrics, "short" is: centroid farther than R from the target,
+    # strictly. The square centred exactly R = 1 m from the target is not short.
+    mapping = {**SYNTHETIC, "target": {"position": [0.0, 0.0], "standoff_radius": 1.0},
+               "obstacles": []}
+    mapping["formation"] = {"positions": [[3.0, 1.0], [3.0, -1.0], [5.0, -1.0], [5.0, 1.0]]}
+    scenario = parse_scenario(mapping)
+    at_rest = np.repeat(np.array([[0.0, 1.0], [0.0, -1.0], [2.0, -1.0], [2.0, 1.0]])[None],
+                        500, axis=0)
+    metrics = compute_metrics(synthetic_log(at_rest), scenario)
+    assert metrics["final_centroid_error_m"] == 1.0 and metrics["deadlock"] is False
+    metrics = compute_metrics(synthetic_log(at_rest + [2**-20, 0.0]), scenario)
+    assert metrics["deadlock"] is True and metrics["deadlock_time_s"] == pytest.approx(2.0)
+
+
+SAFE = {"unstable": False, "collisions": 0, "obstacle_clearance_min_m": [0.1],
+        "altitude_error_max_m": 0.02, "deadlock": False, "converged": True}
+"""A physics run's safety-relevant keys of a safe, arrived run."""
+
+
+@pytest.mark.parametrize("changes, safe, verdict", [
+    ({}, True, "arrived"),
+    ({"converged": False}, True, "not_arrived"),
+    ({"deadlock": True, "converged": False}, True, "deadlock"),
+    ({"collisions": 1}, False, "unsafe"),
+    ({"collisions": 1, "deadlock": True}, False, "unsafe"),
+    ({"obstacle_clearance_min_m": [0.1, 0.0]}, False, "unsafe"),
+    ({"intersample_clearance_min_m": [-1e-6]}, False, "unsafe"),
+    ({"intersample_clearance_min_m": [0.05]}, True, "arrived"),
+    ({"altitude_error_max_m": 0.2501}, False, "unsafe"),
+    ({"altitude_error_max_m": 0.25}, True, "arrived"),
+    ({"unstable": True}, False, "unstable"),
+    ({"unstable": True, "collisions": 3, "deadlock": True}, False, "unstable"),
+])
+def test_is_safe_and_outcome_follow_their_definitions(changes: dict[str, Any], safe: bool,
+                                                      verdict: str) -> None:
+    """is_safe: stable, no contact onset, every clearance > 0 at and between samples,
+    altitude held to ALTITUDE_LOSS_M = 0.25 m; outcome: unstable, else unsafe, else
+    deadlock, else arrived / not_arrived (mjsim/metrics.py docstrings)."""
+    from mjsim.metrics import OUTCOMES, is_safe, outcome
+
+    metrics = {**SAFE, **changes}
+    assert is_safe(metrics) is safe
+    assert outcome(metrics) == verdict and verdict in OUTCOMES
+    kinematic = {k: v for k, v in metrics.items()
+                 if k not in ("unstable", "collisions", "altitude_error_max_m")}
+    if not changes.keys() & {"unstable", "collisions", "altitude_error_max_m"}:
+        # A kinematic run has none of the physics keys: it is stable and contact-free.
+        assert is_safe(kinematic) is safe
+        assert outcome(kinematic) == verdict

@@ -438,6 +438,21 @@ def test_payload_feedforward_cancels_the_analytic_sag(payload_mass: float) -> No
         assert metrics["collisions"] == 0 and metrics["rotor_saturation_fraction"] == 0.0
 
 
+def test_the_payload_share_enters_the_flight_law_as_documented() -> None:
+    """FlightController: m_ff = m + m_s with feedforward, m without; a negative or
+    non-finite share is refused with a message naming the value."""
+    params = QuadrotorParams()
+    gains = flight_gains(load_scenario(), "feedforward")
+    assert FlightController(params, gains, payload_share=0.3).feedforward_mass == \
+        params.mass + 0.3
+    assert FlightController(params, gains, payload_share=0.0).feedforward_mass == params.mass
+    assert FlightController(params, flight_gains(load_scenario(), "none"),
+                            payload_share=0.3).feedforward_mass == params.mass
+    for bad in (-0.25, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match=f"payload_share must be >= 0 kg, got {bad!r}"):
+            FlightController(params, gains, payload_share=bad)
+
+
 ALTITUDE_ERROR_BOUND_M = 0.049
 """Default paper run, 1 kg, feedforward: half the analytic sag of an
 uncompensated share, 0.25 kg x 9.81 / (1 kg x 25 1/s^2) / 2. The feedforward

@@ -127,6 +127,18 @@ def test_scaled_rhombus_is_scaled_back_in_one_step(scale: float) -> None:
             assert edge_residual(q, d) <= ROUND_OFF_M
 
 
+def test_the_default_is_the_documented_two_steps() -> None:
+    """README and docstring: two Gauss-Newton steps after every ZOH step. From a
+    drift of 0.1 m the second step still leaves 1e-11 .. 1e-8 m that a third
+    removes, so the default is distinguishable from both neighbours."""
+    rng = np.random.default_rng(2)
+    p = random_drifted_ring(rng, 2.0, 0.1)
+    default = project_edges(p, 2.0)
+    np.testing.assert_array_equal(default, project_edges(p, 2.0, iterations=2))
+    assert edge_residual(default, 2.0) > 1e3 * ROUND_OFF_M
+    assert edge_residual(project_edges(p, 2.0, iterations=3), 2.0) <= ROUND_OFF_M
+
+
 def test_points_already_on_the_manifold_are_left_where_they_are() -> None:
     rng = np.random.default_rng(5)
     for _ in range(20):
@@ -195,8 +207,8 @@ def test_projection_is_the_nearest_point_to_second_order(drift: float) -> None:
 
 def test_residual_converges_quadratically() -> None:
     """r_(k+1) <= C r_k^2 with C ~ 1/d (the constraints' curvature), until
-    rounding: from 1e-2 m of drift the residuals fall ~1e-2 -> 1e-5 -> 1e-11
-    -> round-off. A linearly convergent (e.g. damped) step would keep a fixed
+    rounding: from 1e-2 m of drift the residuals fall 1e-2 -> 1e-5 .. 1e-7 ->
+    round-off. A linearly convergent (e.g. damped) step would keep a fixed
     ratio r_(k+1) / r_k instead."""
     rng = np.random.default_rng(3)
     for _ in range(20):
