@@ -871,3 +871,53 @@ def test_is_safe_and_outcome_follow_their_definitions(changes: dict[str, Any], s
         # A kinematic run has none of the physics keys: it is stable and contact-free.
         assert is_safe(kinematic) is safe
         assert outcome(kinematic) == verdict
+
+
+def test_summary_lines_print_the_metrics_they_name() -> None:
+    """The stdout summary, parsed back: every number it prints is the metric its
+    label names, to the printed precision."""
+    import re
+
+    from mjsim.metrics import summary_lines
+
+    scenario = synthetic_scenario()
+    log = synthetic_log(formation_path([(0.0, 3.0, 0.5)], 600, 100.0, seed=1), physics=True)
+    metrics = compute_metrics(log, scenario)
+    metrics["deviation_from_kinematic_max_m"] = 0.4321  # written by the job
+    assert metrics["deadlock"] is True
+    text = "\n".join(summary_lines(metrics))
+
+    def number(pattern: str) -> list[float]:
+        found = re.search(pattern, text)
+        assert found, pattern
+        return [float(v) for v in found.groups()]
+
+    duration, wall = number(r"physics run 'synthetic': ([\d.]+) s simulated in ([\d.]+) s")
+    assert duration == pytest.approx(metrics["duration_s"], abs=0.05)  # printed .1f
+    assert wall == pytest.approx(metrics["wall_time_s"], abs=0.005)  # .2f
+    clear = re.search(r"  obstacle clearance min \[m\]: (.*)\n", text).group(1).split(", ")
+    np.testing.assert_allclose([float(c) for c in clear], metrics["obstacle_clearance_min_m"],
+                               rtol=0, atol=5e-4)
+    assert all(c[0] in "+-" for c in clear)
+    assert number(r"  diag13 \[m\]: ([\d.]+) \.\. ([\d.]+); edge drift max: ([\d.e+-]+) m") \
+        == pytest.approx([metrics["diag13_min_m"], metrics["diag13_max_m"],
+                          metrics["edge_length_drift_max_m"]], rel=5e-3, abs=5e-4)
+    assert number(r"  \|u\|_inf max: ([\d.]+) m/s; QP failures: (\d+)") == pytest.approx(
+        [metrics["control_inf_norm_max_mps"], metrics["qp_failures"]], abs=5e-7)
+    assert number(r"  final centroid error: ([\d.]+) m; standoff error: ([\d.]+) m") == \
+        pytest.approx([metrics["final_centroid_error_m"], metrics["final_standoff_error_m"]],
+                      abs=5e-4)
+    assert number(r"  collisions: (\d+); tracking error rms: ([\d.]+) m/s; deviation from "
+                  r"kinematic: ([\d.]+) m; rotor saturation: ([\d.]+) %") == pytest.approx(
+        [metrics["collisions"], metrics["tracking_error_rms_mps"], 0.4321,
+         100 * metrics["rotor_saturation_fraction"]], abs=5e-3)
+    assert number(r"  DEADLOCK: formation at rest short of the standoff circle "
+                  r"\(detected at t = ([\d.]+) s\)") == pytest.approx(
+        [metrics["deadlock_time_s"]], abs=0.05)
+    assert len(text.splitlines()) == 7
+    # A kinematic run without obstacles and without a deadlock: no physics or deadlock line.
+    plain = compute_metrics(synthetic_log(sweeping_formation(30, 1)), parse_scenario(
+        {k: v for k, v in SYNTHETIC.items() if k != "obstacles"}))
+    lines = summary_lines(plain)
+    assert len(lines) == 5 and lines[0].startswith("kinematic run 'synthetic'")
+    assert lines[1] == "  obstacle clearance min [m]: none"
