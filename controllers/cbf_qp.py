@@ -134,6 +134,9 @@ class QpParams:
         gamma: obstacle barrier gain, eq. (18).
         u_max: per-component input bound, eq. (2) [m/s].
         edge_stabilization: k of the edge rows [1/s]; 0 is eq. (4).
+
+    The defaults of the paper's parameters (Section IV) live here; the
+    scenario's ``[guidance]`` table takes its defaults from them.
         target: p_T, shape (2,) [m]; standoff_radius: R [m].
         obstacle_centers: (M, 2) [m]; obstacle_radii: (M,) [m], already
             inflated by any safety margin.
@@ -169,7 +172,7 @@ class QpParams:
     w2: float = 4.0
     gamma: float = 10.0
     u_max: float = 1.0
-    edge_stabilization: float = 0.0
+    edge_stabilization: float = 2.0
     vehicle_radius: float = 0.0
     barrier_linear_gain: float = 0.0
     sampled_data_period: float = 0.0

@@ -23,6 +23,7 @@ from controllers.convex import (
     point_distances,
     ring_distances,
 )
+from controllers.cbf_qp import QpParams
 from controllers.flight import COMPENSATION_MODES
 from controllers.geometry import EDGES, is_convex_ring, signed_distance_to_polygon
 
@@ -153,17 +154,17 @@ class Guidance:
             0 is eq. (4) as printed.
     """
 
-    eta: float = 5.0
-    delta_min: float = 1.0
-    delta_max: float = 3.87
-    beta_T: float = 2.0
-    beta_c: float = 2.0
-    w1: float = 2.0
-    w2: float = 4.0
-    gamma: float = 10.0
-    u_max: float = 1.0
+    eta: float = QpParams.eta
+    delta_min: float = QpParams.delta_min
+    delta_max: float = QpParams.delta_max
+    beta_T: float = QpParams.beta_T
+    beta_c: float = QpParams.beta_c
+    w1: float = QpParams.w1
+    w2: float = QpParams.w2
+    gamma: float = QpParams.gamma
+    u_max: float = QpParams.u_max
     control_rate: float = 100.0
-    edge_stabilization: float = 2.0
+    edge_stabilization: float = QpParams.edge_stabilization
 
 
 GUIDANCE_INPUTS = ("reference", "measured")

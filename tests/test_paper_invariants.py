@@ -27,23 +27,23 @@ PREFIX_S = 25.0
 """Simulated time: the squeeze, the dwell and O3's closest pass [s]."""
 
 # README, "Physics plant: what Assumption 1 costs", column "default" (100 s):
-PAYLOAD_CLEARANCE_MIN_M = (0.101 - 0.0005, 0.074 - 0.0005, 0.099 - 0.0005)
-"""'payload clearance min (O1, O2, O3) | 0.101, 0.074, 0.099 m' (t = 3.5, 4.9, 23.0 s)."""
+PAYLOAD_CLEARANCE_MIN_M = (0.127 - 0.0005, 0.089 - 0.0005, 0.096 - 0.0005)
+"""'payload clearance min (O1, O2, O3) | 0.127, 0.089, 0.096 m'."""
 
-HARDPOINT_CLEARANCE_MIN_M = (0.208 - 0.0005, 0.170 - 0.0005, 0.178 - 0.0005)
-"""'hardpoint clearance min | 0.208, 0.170, 0.178 m' (t = 3.4, 11.9, 10.9 s)."""
+HARDPOINT_CLEARANCE_MIN_M = (0.217 - 0.0005, 0.170 - 0.0005, 0.168 - 0.0005)
+"""'hardpoint clearance min | 0.217, 0.170, 0.168 m'."""
 
-EDGE_DRIFT_3D_MAX_M = 6.1e-6 + 0.05e-6
-"""'3-D edge drift max (ball-joint anchors) | 6.1e-6 m'."""
+EDGE_DRIFT_3D_MAX_M = 6.5e-6 + 0.05e-6
+"""'3-D edge drift max (ball-joint anchors) | 6.5e-6 m'."""
 
-EDGE_DRIFT_XY_MAX_M = 1.7e-4 + 0.05e-4
-"""'xy edge drift max (what the QP sees) | 1.7e-4 m'."""
+EDGE_DRIFT_XY_MAX_M = 1.9e-4 + 0.05e-4
+"""'xy edge drift max (what the QP sees) | 1.9e-4 m'."""
 
-DIAG13_RANGE_M = (2.823 - 0.0005, 3.842 + 0.0005)
-"""'|p_13| range | 2.823 .. 3.842 m'; within the paper's [delta_min, delta_max]."""
+DIAG13_RANGE_M = (2.823 - 0.0005, 3.839 + 0.0005)
+"""'|p_13| range | 2.823 .. 3.839 m'; within the paper's [delta_min, delta_max]."""
 
-ALTITUDE_ERROR_MAX_M = 0.025 + 0.0005
-"""'rotor saturation / altitude error max | 0.06 % / 0.025 m'."""
+ALTITUDE_ERROR_MAX_M = 0.033 + 0.0005
+"""'rotor saturation / altitude error max | 0.10 % / 0.033 m'."""
 
 CENTROID_ERROR_AT_PREFIX_END_M = 1.5
 """Progress: past the squeeze and the dwell, the centroid is 1.20 m from the

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from mjsim.kinematic import project_edges
+from controllers.geometry import project_edges
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
