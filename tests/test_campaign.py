@@ -176,7 +176,8 @@ def test_generated_campaign_grows_and_refuses_other_settings(
     before = (out / "scenarios" / "seed4-0000.toml").read_text()
     assert cli.main([*common, "--n", "1", "--seed", "5"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: --out: ") and "of different settings (campaign.seed: 4 -> 5)" in err
+    assert err.startswith("error: --out: ")
+    assert "of different settings (campaign.seed: 4 -> 5)" in err
     assert err.count("\n") == 1
     assert (out / "scenarios" / "seed4-0000.toml").read_text() == before  # untouched
 
