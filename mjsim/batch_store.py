@@ -83,18 +83,21 @@ class RunOutcome:
 # ---------------------------------------------------------------- fingerprints
 
 
-def _source_files() -> list[tuple[str, Path]]:
+def _source_files() -> list[tuple[str, Any]]:
+    """(name, file) of every source the runs depend on: the ``.py`` files of
+    ``mjsim/`` and ``controllers/``, and the MJCF files shipped as
+    ``mjsim.models`` (found through the package, so a wheel hashes them too)."""
     import controllers
     import mjsim
+    from mjsim.models import model_file, model_files
 
     roots = [Path(mjsim.__file__).resolve().parent, Path(controllers.__file__).resolve().parent]
-    files = [p for root in roots for p in root.rglob("*.py")]
-    models = roots[0].parent / "models"
-    if models.is_dir():
-        files += models.rglob("*.xml")
     base = roots[0].parent
-    return sorted((p.relative_to(base).as_posix(), p) for p in files
-                  if "__pycache__" not in p.parts)
+    files: list[tuple[str, Any]] = [(p.relative_to(base).as_posix(), p)
+                                    for root in roots for p in root.rglob("*.py")
+                                    if "__pycache__" not in p.parts]
+    files += [(f"models/{name}", model_file(name)) for name in model_files()]
+    return sorted(files, key=lambda item: item[0])
 
 
 def source_digest() -> str:
