@@ -38,7 +38,7 @@ ROTOR_REACH_AT_TILT_LIMIT_M = 0.14
 only touch an obstacle whose surface is closer than this to a hardpoint."""
 
 PAPER_EXACT_STRIKE_S = 6.0
-"""``mjsim fly --paper-exact``: the first rotor strike (on O2) is at
+"""``mjsim fly --paper-exact``: the first rotor strike (UAV 2 on O3) is at
 t = 5.759 s, so 5.76 s is the shortest --duration that exits 3 (5.75 s
 exits 0); 6.0 s leaves a margin for rounding-level changes of the flight."""
 
@@ -233,7 +233,7 @@ def test_kinematic_unsafe_and_stalled_exits_3_and_4_when_unsafe_is_allowed(
 
 
 def test_fly_paper_exact_rotor_strike_exits_3_unless_allowed(tmp_path: Path, capsys) -> None:
-    """Eq. (19) as printed on the plant: the payload polygon clears O2, the rotors do not."""
+    """Eq. (19) as printed on the plant: the payload polygon clears O3, the rotors do not."""
     argv = ["fly", "--paper-exact", "--duration", str(PAPER_EXACT_STRIKE_S)]
     code, metrics, _, err = run(argv, tmp_path / "a", capsys)
     assert metrics["collisions"] >= 1

@@ -21,15 +21,15 @@ for what the log cannot show directly, a replay:
 Two short flights through the first squeeze of the paper scenario are
 written by the real job (``fly_job``; figures skipped, they do not enter
 the metrics): the default guidance (safe, 0 contacts) and ``--paper-exact``
-(rotors strike O2 from t = 5.759 s). Synthetic logs cover what the flights
-do not reach: obstacle centres inside the polygon, deadlocks, convergence.
+(UAV 2's rotors strike O3 from t = 5.759 s, UAV 4's O2 from 6.264 s).
+Synthetic logs cover what the flights do not reach: obstacle centres inside
+the polygon, deadlocks, convergence.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import mujoco
@@ -55,7 +55,8 @@ DEFAULT_RUN_S = 8.0
 approaches to O1 and O2 (t = 3.5 s, 4.9 s) and the hardpoints' to O1 (3.4 s)."""
 
 PAPER_EXACT_RUN_S = 6.5
-"""``--paper-exact``: rotors strike O2 at t = 5.759, 5.799, 6.136 s, ..."""
+"""``--paper-exact``: 13 contact onsets, UAV 2's rotors on O3 at t = 5.759, 5.799,
+6.136 s, ..., UAV 4's on O2 from 6.264 s."""
 
 LENGTH_TOL_M = 1e-12
 """Two computations of a distance of ~10 m from the same floats [m]."""
@@ -460,7 +461,7 @@ def test_collisions_are_recounted_from_mujocos_contacts(flights, replays, name: 
     if flight.with_safety:
         assert played.contact_onsets == 0
     else:
-        assert played.contact_onsets >= 2  # rotor strikes on O2 at 5.759 and 5.799 s
+        assert played.contact_onsets >= 2  # rotor strikes on O3 at 5.759 and 5.799 s
 
 
 @pytest.mark.parametrize("name", FLIGHTS)
