@@ -250,6 +250,9 @@ def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.R
     for k in range(N_UAVS):
         vehicle = _vehicle_mjcf()
         vehicle.model = uav_prefix(k)[:-1]
+        # The vehicle file's own <option timestep> would win over the scene's
+        # when attached (dm_control merges child options last).
+        vehicle.option.timestep = scenario.sim.timestep
         vehicle.worldbody.body["quadrotor"].freejoint.remove()
         for key in list(vehicle.keyframe.key):
             key.remove()  # sized for one vehicle; the scene gets its own "hover"

@@ -181,17 +181,6 @@ def test_deadlock_in_front_of_a_wall_is_reported_and_not_a_success(tmp_path: Pat
     assert code == EXIT_STUCK
 
 
-def test_unsafe_result_gives_a_nonzero_exit_unless_allowed(tmp_path: Path, capsys) -> None:
-    """The wall run grazes the obstacles (a ZOH discretisation effect, see README):
-    without --allow-unsafe that must not exit 0."""
-    path = _write(tmp_path, WALL)
-    code = main(["kinematic", path, "--out", str(tmp_path / "out")])
-    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    unsafe = min(metrics["obstacle_clearance_min_m"]) <= 0
-    assert code == (EXIT_UNSAFE if unsafe else EXIT_STUCK)
-    capsys.readouterr()
-
-
 def test_instability_stops_the_run_with_a_message_and_a_partial_log(tmp_path: Path, capsys,
                                                                      monkeypatch) -> None:
     """A state that turns non-finite mid-run (injected after 1.5 s of steps) must

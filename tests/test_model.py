@@ -517,3 +517,15 @@ def test_readback_mismatch_names_the_field(paper_model, field: str, value) -> No
 def test_compile_scene_runs_the_check(paper: Scenario) -> None:
     with pytest.raises(ModelMismatchError, match="arm_length"):
         compile_scene(paper, params=replace(PARAMS, arm_length=0.2))
+
+
+@pytest.mark.parametrize("timestep", [0.0005, 0.001, 0.002])
+def test_the_scene_steps_at_the_scenarios_timestep(timestep) -> None:
+    """sim.timestep reaches the compiled model (the vehicle file's own
+    <option timestep="0.001"> used to win when the vehicles were attached)."""
+    from mjsim.assembly import compile_scene
+    from mjsim.scenario import load_scenario
+
+    scenario = load_scenario().with_overrides(**{"sim.timestep": timestep})
+    model, _ = compile_scene(scenario, 1.0)
+    assert model.opt.timestep == timestep
