@@ -107,9 +107,15 @@ def _exit_when_orphaned(parent: int) -> None:
             os._exit(1)
 
 
-def _pool_worker_init() -> None:
-    """Pool workers would outlive a SIGKILLed parent, blocked on the task queue."""
-    threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), daemon=True).start()
+def _pool_worker_init(parent: int) -> None:
+    """Pool workers would outlive a SIGKILLed parent, blocked on the task queue.
+
+    ``parent`` is the pool's process id, passed from the parent: a worker
+    spawned just as its parent is killed starts already orphaned, and would
+    read its new parent (init) from ``os.getppid()`` and never notice."""
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=_exit_when_orphaned, args=(parent,), daemon=True).start()
 
 
 @contextmanager
@@ -175,7 +181,7 @@ def _executor(workers: int, scheduler: str | None) -> Iterator[Executor | None]:
 
     # spawn: no MuJoCo/OpenGL state forked from the parent.
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_pool_worker_init)
+                               initializer=_pool_worker_init, initargs=(os.getpid(),))
     try:
         yield pool
     except KeyboardInterrupt:
