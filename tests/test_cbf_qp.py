@@ -712,7 +712,7 @@ def monolithic_rows(p: np.ndarray, prm: QpParams
         vals += [c for k in range(4) for c in (-w[k] * nx, -w[k] * ny)]
         bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * prm.u_max + 1.0)
         rot = zoh.rotation_margin(dist) if zoh is not None else 0.0
-        upper.append(barrier(bound, h - rot - e_p))
+        upper.append(barrier(bound, max(h, 0.0) - rot - e_p))  # inside: never deeper
     if prm.vehicle_radius > 0:
         for (ox, oy), radius in zip(prm.obstacle_centers, prm.obstacle_radii):
             for k in range(4):
@@ -722,7 +722,7 @@ def monolithic_rows(p: np.ndarray, prm: QpParams
                 vals += (-nx, -ny)
                 h = dist - (float(radius) + prm.vehicle_radius)
                 bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * prm.u_max + 1.0)
-                upper.append(barrier(bound, h - e_p))
+                upper.append(barrier(bound, max(h, 0.0) - e_p))
     return vals, upper, relaxed
 
 
