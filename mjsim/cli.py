@@ -71,7 +71,8 @@ def _scenario(args: argparse.Namespace, overrides: dict[str, Any] | None = None)
 def cmd_kinematic(args: argparse.Namespace) -> int:
     from mjsim.jobs import kinematic_job
 
-    scenario = _scenario(args, {"sim.duration": args.duration})
+    scenario = _scenario(args, {"sim.duration": args.duration,
+                                "escape.mode": "off" if args.no_escape else None})
     out = writable_dir(Path(args.out))
     metrics = kinematic_job(scenario, out, paper_exact=args.paper_exact)
     return _exit_status(metrics, allow_unsafe=args.allow_unsafe)
@@ -82,7 +83,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from mjsim.physics import PhysicsOptions
 
     scenario = _scenario(args, {"sim.duration": args.duration, "payload.mass": args.payload_mass,
-                                "flight.compensation": args.compensation})
+                                "flight.compensation": args.compensation,
+                                "escape.mode": "off" if args.no_escape else None})
     flight_kernel = _flight_kernel(args.flight_kernel)
     out = writable_dir(Path(args.out))
     render_options = _render_options(args) if args.video else None
@@ -162,8 +164,12 @@ def _exit_status(metrics: dict[str, Any], allow_unsafe: bool) -> int:
               "pass --allow-unsafe to accept", file=sys.stderr)
         return EXIT_UNSAFE
     if metrics["deadlock"]:
-        print(f"error: run not successful: deadlock detected at t = "
-              f"{metrics['deadlock_time_s']:.2f} s", file=sys.stderr)
+        if metrics.get("unreachable"):
+            print("error: run not successful: target unreachable (no admissible ring "
+                  "fits through the obstacles; proven before the first step)", file=sys.stderr)
+        else:
+            print(f"error: run not successful: deadlock detected at t = "
+                  f"{metrics['deadlock_time_s']:.2f} s", file=sys.stderr)
         return EXIT_STUCK
     if not metrics["converged"]:
         print("note: the formation has not reached the standoff circle within the run "
@@ -182,6 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("scenario", nargs="?", default=None,
                        help="scenario TOML (default: the paper's Section IV)")
 
+    def no_escape_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--no-escape", action="store_true",
+                       help="the plain QP: no escape from its equilibria (escape.mode = "
+                            "\"off\"); they are still detected and reported")
+
     def flight_kernel_arg(p: argparse.ArgumentParser) -> None:
         p.add_argument("--flight-kernel", choices=("auto", "numpy", "compiled"), default="auto",
                        help="flight law at every physics step: numpy, or compiled with numba "
@@ -192,7 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--duration", type=_positive_float, help="simulated time [s]")
     p.add_argument("--paper-exact", action="store_true",
-                   help="eq. (19) exactly as printed, without the sampled-data safety layer")
+                   help="eq. (19) exactly as printed, without the sampled-data safety layer "
+                        "and the escape layer")
+    no_escape_arg(p)
     p.add_argument("--allow-unsafe", action="store_true",
                    help="exit 0 even if a clearance is negative")
     p.set_defaults(func=cmd_kinematic)
@@ -206,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compensation", choices=COMPENSATION_MODES,
                    help="payload compensation of the flight controller")
     p.add_argument("--paper-exact", action="store_true",
-                   help="no safety margins: eq. (19) exactly as printed")
+                   help="no safety margins, no escape layer: eq. (19) exactly as printed")
+    no_escape_arg(p)
     p.add_argument("--allow-unsafe", action="store_true",
                    help="exit 0 even after a collision or a negative clearance")
     p.add_argument("--video", action="store_true", help="render DIR/video.mp4 after the run")

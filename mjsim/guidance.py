@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from controllers.cbf_qp import QpParams
+from controllers.escape import EscapeGuidance, EscapeParams
 from mjsim.scenario import Scenario
 
 
@@ -56,3 +59,49 @@ def guidance_name(paper_exact: bool) -> str:
     as printed) or ``sampled-data`` (the default: eq. (19) plus the
     sampled-data bounds and certificate, and in physics the [safety] margins)."""
     return GUIDANCE_NAMES[1] if paper_exact else GUIDANCE_NAMES[0]
+
+
+def escape_params(scenario: Scenario, paper_exact: bool = False) -> EscapeParams | None:
+    """Settings of the escape layer for ``scenario``; None (the plain QP) with
+    ``escape.mode = "off"`` or for eq. (19) as printed."""
+    e = scenario.escape
+    if paper_exact or e.mode == "off":
+        return None
+    return EscapeParams(stall_window=e.stall_window, stall_speed=e.stall_speed,
+                        lookahead=e.lookahead, resolution=e.resolution,
+                        detour_weight=e.detour_weight, max_replans=int(e.max_replans))
+
+
+def escape_extra(guide: EscapeGuidance, enabled: bool) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The escape layer's record for a run log: ``extra`` entries and event lines.
+
+    ``escape_detections_s``: time of each detected equilibrium [s];
+    ``escape_unreachable``: 1 when the target was proven unreachable;
+    ``escape_gave_up_s``: when the layer stopped escaping [s], NaN if never;
+    ``escape``: "route" or "off". The per-step CLF target is logged by the
+    runner as ``clf_target``."""
+    state = guide.state
+    extra = {
+        "escape": np.array("route" if enabled else "off"),
+        "escape_detections_s": np.array([d.time for d in state.detections], dtype=float),
+        "escape_unreachable": np.array(int(state.unreachable)),
+        "escape_gave_up_s": np.array(np.nan if state.gave_up_time is None
+                                     else state.gave_up_time),
+    }
+    events = []
+    if state.unreachable:
+        events.append("t=0.000 s: target unreachable: no centroid path keeps the least "
+                      f"inradius of an admissible ring ({guide.hard_clearance:.3f} m) "
+                      "from every obstacle")
+    routes = iter(state.routes)
+    for detection in state.detections:
+        events.append(detection.describe())
+        if enabled and (state.gave_up_time is None or detection.time < state.gave_up_time):
+            route = next(routes, None)
+            if route is not None:
+                events.append(f"  escape route: {len(route.points) - 1} segments, "
+                              f"{route.length:.2f} m, clearance >= {route.clearance:.3f} m")
+    if enabled and state.gave_up_time is not None and not state.unreachable:
+        events.append(f"t={state.gave_up_time:.3f} s: escape gave up (no route left "
+                      "or the replans used up)")
+    return extra, events

@@ -18,8 +18,9 @@ import time
 import numpy as np
 
 from controllers.cbf_qp import CbfQp
+from controllers.escape import EscapeGuidance
 from controllers.geometry import project_edges
-from mjsim.guidance import guidance_name, qp_params
+from mjsim.guidance import escape_extra, escape_params, guidance_name, qp_params
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
@@ -36,7 +37,8 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
         with_safety: Apply the scenario's [safety] margins (used for the
             physics run's kinematic twin); False keeps the printed radii.
         paper_exact: Eq. (19) exactly as printed (``mjsim kinematic
-            --paper-exact``), without the sampled-data safety layer.
+            --paper-exact``), without the sampled-data safety layer and
+            without the escape layer.
         qp: A prepared controller (tests inject one); built from the
             scenario when None.
     Returns:
@@ -47,6 +49,8 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
     steps = int(round(duration / dt))
     params = qp_params(scenario, with_safety, sampled_data=not paper_exact)
     qp = CbfQp(params) if qp is None else qp
+    escape = escape_params(scenario, paper_exact)
+    guide = EscapeGuidance(qp, escape, dt)
     margin = scenario.safety.obstacle_margin if with_safety else 0.0
     d = scenario.edge_length
     m_obs = len(scenario.obstacles)
@@ -58,6 +62,7 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
     h_shape = np.empty(steps + 1)
     lam = np.empty((steps + 1, m_obs, 2))
     slack = np.empty((steps + 1, 2))
+    goal = np.empty((steps + 1, 2))
     fallback = np.zeros(steps + 1, dtype=bool)
     correction = np.zeros(steps + 1)
     zoh_scale = np.ones(steps + 1)
@@ -67,8 +72,8 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
     p = scenario.formation.array
     start = time.perf_counter()
     for k in range(steps + 1):
-        result = qp.solve(p)
-        p_log[k], u_log[k] = p, result.u
+        result = guide.solve(p, t[k])
+        p_log[k], u_log[k], goal[k] = p, result.u, guide.goal
         h_obs[k] = result.h_obstacle + margin
         h_shape[k], lam[k], slack[k] = result.h_shape, result.lambda_points, result.slack
         zoh_scale[k], relaxed[k] = result.zoh_scale, result.relaxed
@@ -83,10 +88,13 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
     wall = time.perf_counter() - start
     if fallback.sum() > len(events):
         events.append(f"... {int(fallback.sum())} QP fallbacks in total")
+    escape_record, escape_events = escape_extra(guide, escape is not None)
+    events += escape_events
     return RunLog(
         mode="kinematic", t=t, p=p_log, u=u_log, h_obstacle=h_obs, h_shape=h_shape,
         lambda_point=lam, slack=slack, qp_fallback=fallback,
         extra={"edge_projection_m": correction, "zoh_scale": zoh_scale, "qp_relaxed": relaxed,
-               "guidance": np.array(guidance_name(paper_exact=paper_exact))},
+               "guidance": np.array(guidance_name(paper_exact=paper_exact)),
+               "clf_target": goal, **escape_record},
         events=events, wall_time_s=wall,
     )

@@ -136,6 +136,14 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
     else:
         edge_drift = np.abs(xy_edges - d)
 
+    detections = np.asarray(log.extra.get("escape_detections_s", np.zeros(0)), dtype=float)
+    unreachable = bool(int(log.extra.get("escape_unreachable", 0)))
+    gave_up = float(log.extra.get("escape_gave_up_s", np.nan))
+    equilibrium_at_end = final_equilibrium(detections, float(log.t[-1]),
+                                           scenario.escape.stall_window)
+    deadlock, deadlock_time = deadlock_verdict(deadlock_at, equilibrium_at_end, unreachable,
+                                               bool(converged[-1]))
+
     final = p[-1]
     metrics: dict[str, Any] = {
         "mode": log.mode,
@@ -159,8 +167,14 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
         "final_centroid_error_m": float(centroid_err[-1]),
         "final_standoff_error_m": float(standoff_err[-1]),
         "qp_failures": log.qp_failures,
-        "deadlock": deadlock_at is not None,
-        "deadlock_time_s": deadlock_at,
+        "deadlock": deadlock,
+        "deadlock_time_s": deadlock_time,
+        "deadlock_at_rest_s": deadlock_at,
+        "escape": str(log.extra.get("escape", "off")),
+        "equilibria_detected_s": [float(v) for v in detections],
+        "equilibrium_at_end_s": equilibrium_at_end,
+        "unreachable": unreachable,
+        "escape_gave_up_s": None if not np.isfinite(gave_up) else float(gave_up),
         "shape_in_bounds": bool(diag13.min() >= g.delta_min and diag13.max() <= g.delta_max),
         "converged": bool(converged[-1]),
         "arrival_time_s": None if arrival_index is None else float(log.t[arrival_index]),
@@ -235,6 +249,42 @@ def is_safe(metrics: dict[str, Any]) -> bool:
             and metrics.get("altitude_error_max_m", 0.0) <= ALTITUDE_LOSS_M)
 
 
+def final_equilibrium(detections: np.ndarray, end: float, window: float) -> float | None:
+    """Start of the chain of equilibrium detections that lasts to the end of a run [s].
+
+    The escape layer (:mod:`controllers.escape`) re-arms its detector after
+    each detection, so a formation held to the end is detected again every
+    ``window`` [s]. A chain is a run of detections less than 1.5 windows
+    apart; it lasts to the end when its last detection is within 1.5 windows
+    of ``end`` [s]. None when there is no such chain.
+    """
+    times = np.sort(np.asarray(detections, dtype=float))
+    if times.size == 0 or end - times[-1] > 1.5 * window:
+        return None
+    start = times.size - 1
+    while start > 0 and times[start] - times[start - 1] < 1.5 * window:
+        start -= 1
+    return float(times[start])
+
+
+def deadlock_verdict(rest_time: float | None, equilibrium_time: float | None,
+                     unreachable: bool, converged: bool) -> tuple[bool, float | None]:
+    """(deadlock, deadlock_time_s) of a run.
+
+    A run that did not converge is deadlocked when the target was proven
+    unreachable (time 0: known before the first step), or when a KKT-detected
+    equilibrium lasted to the end (the chain's first detection), or, as a
+    fallback, when the rest-based :func:`detect_deadlock` fired (its time);
+    the earliest of these times is reported.
+    """
+    if converged:
+        return False, None
+    if unreachable:
+        return True, 0.0
+    times = [t for t in (equilibrium_time, rest_time) if t is not None]
+    return (True, min(times)) if times else (False, None)
+
+
 OUTCOMES = ("arrived", "deadlock", "not_arrived", "unsafe", "unstable")
 """Verdicts of one run, worst first in :func:`outcome`'s order of checks."""
 
@@ -273,7 +323,19 @@ def summary_lines(metrics: dict[str, Any]) -> list[str]:
             f"{metrics['tracking_error_rms_mps']:.3f} m/s; deviation from kinematic: "
             f"{metrics['deviation_from_kinematic_max_m']:.3f} m; rotor saturation: "
             f"{100 * metrics['rotor_saturation_fraction']:.2f} %")
+    detected = metrics.get("equilibria_detected_s", [])
+    if detected:
+        lines.append(f"  equilibria detected (KKT): {len(detected)}, first at t = "
+                     f"{detected[0]:.1f} s; escape: {metrics.get('escape', 'off')}")
+    if metrics.get("unreachable"):
+        lines.append("  UNREACHABLE: no admissible ring can reach the target "
+                     "(proven by the route planner before the first step)")
     if metrics["deadlock"]:
-        lines.append(f"  DEADLOCK: formation at rest short of the standoff circle "
-                     f"(detected at t = {metrics['deadlock_time_s']:.1f} s)")
+        if metrics.get("unreachable"):
+            why = "target unreachable"
+        elif metrics.get("equilibrium_at_end_s") is not None:
+            why = "held at a KKT equilibrium of the QP to the end"
+        else:
+            why = "formation at rest short of the standoff circle"
+        lines.append(f"  DEADLOCK: {why} (detected at t = {metrics['deadlock_time_s']:.1f} s)")
     return lines

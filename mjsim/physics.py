@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 
 from controllers.cbf_qp import CbfQp
+from controllers.escape import EscapeGuidance
 from controllers.flight import FlightController, FlightGains
 from controllers.flight_compiled import make_flight_kernel, resolve_flight_kernel
 from controllers.geometry import (
@@ -35,7 +36,7 @@ from controllers.geometry import (
 from controllers.vehicle import QuadrotorParams
 from controllers.velocity_integral import VelocityIntegral
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
-from mjsim.guidance import guidance_name, qp_params
+from mjsim.guidance import escape_extra, escape_params, guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
 from mjsim.metrics import obstacle_clearances
 from mjsim.runlog import RunLog
@@ -174,6 +175,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
 
     qp = CbfQp(qp_params(scenario, options.with_safety, sampled_data=options.with_safety,
                          projection_allowance=False)) if qp is None else qp
+    escape = escape_params(scenario, paper_exact=not options.with_safety)
+    guide = EscapeGuidance(qp, escape, 1.0 / scenario.guidance.control_rate)
     controller = FlightController(plant.params, flight_gains(scenario, compensation),
                                   payload_share=plant.payload_mass / 4)
 
@@ -202,6 +205,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     h_shape = np.zeros(samples)
     lam = np.zeros((samples, m_obs, 2))
     slack = np.zeros((samples, 2))
+    goal = np.zeros((samples, 2))
     fallback = np.zeros(samples, dtype=bool)
     zoh_log = np.ones(samples)
     relaxed_log = np.zeros(samples, dtype=bool)
@@ -258,8 +262,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             reference = project_edges(reference + u * period + anchor * (measured - reference), d,
                                       iterations=1)
         u_held = u
-        result = qp.solve(reference if use_reference else measured)
+        result = guide.solve(reference if use_reference else measured, data.time)
         u = result.u
+        goal[k] = guide.goal
         if use_reference:
             # Feedforward: the reference's mean velocity over the last
             # FEEDFORWARD_WINDOW periods (the QP output itself can chatter at
@@ -319,6 +324,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         ref_log[:n] = p_log[:n]
     if fallback.sum() > len([e for e in events if "QP" in e]):
         events.append(f"... {int(fallback.sum())} QP fallbacks in total")
+    escape_record, escape_events = escape_extra(guide, escape is not None)
+    events += escape_events
 
     # Barriers on the measured state, after the run (vectorized over samples).
     measured_lam = lambda_points_batch(p_log[:n], centers)
@@ -347,6 +354,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         "qp_relaxed": relaxed_log[:n],
         "guidance_input": np.array("reference" if use_reference else "measured"),
         "flight_kernel": np.array(kernel_name),
+        "clf_target": goal[:n],
+        **escape_record,
     }
     if options.record_state:
         extra["qpos"] = qpos_log[:n]

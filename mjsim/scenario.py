@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from controllers.cbf_qp import QpParams
 from controllers.convex import (
     ConvexObstacle,
     PolygonError,
@@ -23,7 +24,7 @@ from controllers.convex import (
     point_distances,
     ring_distances,
 )
-from controllers.cbf_qp import QpParams
+from controllers.escape import EscapeParams
 from controllers.flight import COMPENSATION_MODES
 from controllers.geometry import EDGES, is_convex_ring, signed_distance_to_polygon
 
@@ -265,6 +266,37 @@ class Sim:
     deadlock_speed: float = 0.01
 
 
+ESCAPE_MODES = ("route", "off")
+
+
+@dataclass(frozen=True)
+class Escape:
+    """The escape layer above the QP (:mod:`controllers.escape`, Section V).
+
+    Attributes:
+        mode: "route": detect the QP's equilibria from its KKT conditions and
+            follow a global centroid route out of them; "off": the plain QP
+            (the equilibria are still detected and reported). ``mjsim ...
+            --paper-exact`` runs without it either way.
+        stall_window: W [s] over which progress toward the target is measured.
+        stall_speed: progress below this over W, with the CLF row held and a
+            barrier row active, is an equilibrium [m/s].
+        lookahead: how far ahead along the route the CLF target is put [m].
+        resolution: cell side of the route grid [m].
+        detour_weight: how much longer a wide detour may be than a squeeze
+            through a gap narrower than the square (factor 1 + w).
+        max_replans: detections after which the layer gives up (a whole number).
+    """
+
+    mode: str = "route"
+    stall_window: float = EscapeParams.stall_window
+    stall_speed: float = EscapeParams.stall_speed
+    lookahead: float = EscapeParams.lookahead
+    resolution: float = EscapeParams.resolution
+    detour_weight: float = EscapeParams.detour_weight
+    max_replans: float = EscapeParams.max_replans
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One validated scenario; see the README's schema table."""
@@ -278,6 +310,7 @@ class Scenario:
     payload: Payload = field(default_factory=Payload)
     flight: Flight = field(default_factory=Flight)
     sim: Sim = field(default_factory=Sim)
+    escape: Escape = field(default_factory=Escape)
     source: str = "<memory>"
     polygon_obstacles: tuple[PolygonObstacle, ...] = ()
     """Box and polygon obstacles (``type = "box"`` or ``"polygon"``); discs
@@ -358,7 +391,7 @@ def scenario_to_toml(s: Scenario) -> str:
     for polygon in s.polygon_obstacles:  # after the discs, boxes as their corners
         lines += ["", "[[obstacles]]", 'type = "polygon"', f"vertices = {value(polygon.vertices)}",
                   f"height = {value(polygon.height)}"]
-    for section in ("guidance", "safety", "payload", "flight", "sim"):
+    for section in ("guidance", "safety", "payload", "flight", "sim", "escape"):
         table = getattr(s, section)
         lines += ["", f"[{section}]"]
         lines += [f"{f} = {value(getattr(table, f))}" for f in table.__dataclass_fields__]
@@ -417,7 +450,7 @@ def parse_scenario(raw: dict[str, Any], source: str = "<memory>") -> Scenario:
 
     sections = {}
     for key, cls in (("guidance", Guidance), ("safety", Safety), ("payload", Payload),
-                     ("flight", Flight), ("sim", Sim)):
+                     ("flight", Flight), ("sim", Sim), ("escape", Escape)):
         table = top.table(key)
         sections[key] = table.dataclass(cls)
         table.finish()
@@ -772,6 +805,15 @@ def validate(s: Scenario, obstacle_keys: tuple[str, ...] | None = None) -> None:
     _check(f.max_tilt < math.pi / 2, "flight.max_tilt", "must be < pi/2 rad", f.max_tilt)
     for name in ("velocity_integral_gain", "velocity_integral_limit"):
         _check(getattr(f, name) >= 0, f"flight.{name}", "must be >= 0", getattr(f, name))
+
+    e = s.escape
+    _check(e.mode in ESCAPE_MODES, "escape.mode", f"must be one of {', '.join(ESCAPE_MODES)}",
+           e.mode)
+    for name in ("stall_window", "stall_speed", "lookahead", "resolution"):
+        _check(getattr(e, name) > 0, f"escape.{name}", "must be positive", getattr(e, name))
+    _check(e.detour_weight >= 0, "escape.detour_weight", "must be >= 0", e.detour_weight)
+    _check(e.max_replans >= 0 and float(e.max_replans).is_integer(), "escape.max_replans",
+           "must be a whole number >= 0", e.max_replans)
 
     sim = s.sim
     for name in ("duration", "timestep", "deadlock_time", "deadlock_speed"):

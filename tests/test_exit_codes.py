@@ -66,8 +66,9 @@ duration = 13.0
 deadlock_time = 3.0
 """
 """Four discs leave 0.5 m gaps, narrower than the payload can shear to
-(Section V): the formation stops in front of them. At rest from ~7 s, the
-deadlock is reported ~3 s later (sim.deadlock_time shortened from 10 s)."""
+(Section V): the plain QP (``--no-escape``) stops in front of them. At rest
+from ~7 s, the deadlock is reported ~3 s later (sim.deadlock_time shortened
+from 10 s) or earlier by the KKT detector of the escape layer."""
 
 SAFE_WALL = WALL.replace("[sim]", "[safety]\nobstacle_margin = 0.3\n[sim]")
 """The wall with a 0.3 m obstacle margin: the physics formation stops 0.22 m
@@ -206,8 +207,9 @@ def test_kinematic_leak_through_the_barrier_exits_3_unless_allowed(tmp_path: Pat
 
 
 def test_kinematic_deadlock_exits_4(tmp_path: Path, capsys) -> None:
-    code, metrics, out, err = run(["kinematic", scenario_file(tmp_path, WALL)], tmp_path / "o",
-                                  capsys)
+    # The plain QP (--no-escape): the escape layer would go round the wall's ends.
+    code, metrics, out, err = run(["kinematic", scenario_file(tmp_path, WALL), "--no-escape"],
+                                  tmp_path / "o", capsys)
     assert_stalled(metrics, hold=3.0, duration=13.0)
     assert min(metrics["obstacle_clearance_min_m"]) > 0  # stalled, but safe
     assert code == EXIT_STUCK
@@ -249,8 +251,8 @@ def test_fly_paper_exact_rotor_strike_exits_3_unless_allowed(tmp_path: Path, cap
 
 
 def test_fly_deadlock_exits_4(tmp_path: Path, capsys) -> None:
-    code, metrics, out, err = run(["fly", scenario_file(tmp_path, SAFE_WALL)], tmp_path / "o",
-                                  capsys)
+    code, metrics, out, err = run(["fly", scenario_file(tmp_path, SAFE_WALL), "--no-escape"],
+                                  tmp_path / "o", capsys)
     assert_stalled(metrics, hold=3.0, duration=13.0)
     assert metrics["collisions"] == 0 and min(metrics["obstacle_clearance_min_m"]) > 0
     assert min(metrics["hardpoint_clearance_min_m"]) > ROTOR_REACH_AT_TILT_LIMIT_M

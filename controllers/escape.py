@@ -1,0 +1,375 @@
+"""Escape from the QP's local equilibria (Section V), above the QP.
+
+Eq. (19) can bring the formation to rest short of the target: the CLF row's
+pull is balanced by obstacle and shape rows (Section V's undesired
+equilibria; Grover, Liu and Sycara call it a force equilibrium on the
+boundary of the safe set). This layer detects that from the QP's KKT
+conditions and steers out of it by moving the CLF target along a global
+route (:mod:`controllers.route`). It never removes, loosens or reorders a
+safety row: the only thing it changes is the point ``p_T`` of the first CLF
+row, so every safety guarantee of the QP holds unchanged
+(tests/test_escape.py compares the rows with and without it).
+
+**Detection.** At the QP's optimum x = (u, zeta), the KKT stationarity reads
+
+    P x + sum_r y_r a_r = 0,      y_r >= 0 on active inequality rows,
+
+and the slack column of the CLF target row gives y_clf = 2 w1 zeta_1. A
+force equilibrium is u = 0 with zeta_1 > 0: the CLF row is pulling (y_clf
+> 0) and the u-part of its pull, y_clf a_clf, is cancelled by the pushes of
+active barrier and shape rows. Sampled at the control rate the equilibrium
+is rarely a fixed point; measured on the random campaign, the formation
+settles into a 2-cycle, u alternating between two nearly opposite inputs
+at full speed while the centroid creeps at ~3 mm/s. So the test is on the
+input averaged over a window W (the averaged, Filippov, dynamics sits at
+the equilibrium): it fires when
+
+  * the progress toward the CLF goal over the last W is below
+    ``stall_speed`` W (progress: decrease of the remaining route length),
+  * zeta_1 > 0 at every step of the window (the CLF row is held), and
+  * at the last step at least one barrier or shape row is active.
+
+The active rows and their multipliers y (from a non-negative least-squares
+solve of the stationarity on the active set, independent of the solver) are
+reported: they name the obstacles that hold the formation.
+
+**Escape.** At the first detection (or at the start, when asked) the layer
+plans a centroid route from the current centroid to the target and feeds
+the CLF row a carrot: the point ``lookahead`` ahead along the route of the
+centroid's projection on it (pure pursuit). Each further detection blocks
+the gaps between the obstacles that held the formation (a wall between each
+pair of them, :func:`~controllers.route.gap_obstacle`) and plans again, at
+most ``max_replans`` times; after that, or when no route is left, the layer
+gives up and reports it. It never loops: every replan adds a wall, and the
+replans are capped.
+
+**Unreachable.** Before the first step the route planner is asked whether
+the target can be reached at all with the least inradius of any admissible
+ring (:func:`~controllers.route.min_inradius`). If not, no controller can
+bring the formation there: the layer reports ``unreachable`` at t = 0 and
+flies the plain QP, which stays safe.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import nnls
+
+from controllers.cbf_qp import CbfQp, QpResult
+from controllers.cbf_rows import ClfTargetRows
+from controllers.convex import ConvexObstacle, disc
+from controllers.route import (
+    ClearanceGrid,
+    Route,
+    gap_obstacle,
+    min_inradius,
+    plan_route,
+    reachable,
+)
+
+ACTIVE_ROW_TOL = 1e-6
+"""A row counts as active at x when a_r x >= upper_r - ACTIVE_ROW_TOL (scaled by |a_r|)."""
+
+SLACK_TOL = 1e-6
+"""zeta_1 above this means the CLF target row is held (its multiplier 2 w1 zeta_1 > 0)."""
+
+_OBSTACLE_NAME = re.compile(r"(?:^|_)(obstacle|polygon)(\d+)")
+
+
+@dataclass(frozen=True)
+class EscapeParams:
+    """Settings of the escape layer (the scenario's ``[escape]`` table).
+
+    Attributes:
+        stall_window: W [s] over which progress is measured.
+        stall_speed: progress below this [m/s] over W, with the CLF row held
+            and a barrier row active, is an equilibrium.
+        lookahead: distance of the carrot ahead of the centroid along the route [m].
+        resolution: cell side of the route grid [m].
+        detour_weight: w of :func:`~controllers.route.plan_route`.
+        max_replans: detections after which the layer gives up.
+    """
+
+    stall_window: float = 2.0
+    stall_speed: float = 0.05
+    lookahead: float = 2.0
+    resolution: float = 0.1
+    detour_weight: float = 4.0
+    max_replans: int = 4
+
+
+@dataclass
+class Detection:
+    """One detected equilibrium.
+
+    Attributes:
+        time: [s]. centroid: (2,) [m].
+        multipliers: KKT multiplier y_r >= 0 of each active barrier, shape
+            and CLF row, by row name.
+        obstacles: indices (into the planner's obstacle list: discs, then
+            polygons) of the obstacles whose rows are active.
+    """
+
+    time: float
+    centroid: np.ndarray
+    multipliers: dict[str, float]
+    obstacles: tuple[int, ...]
+
+    def describe(self) -> str:
+        rows = ", ".join(f"{name} (y = {y:.3g})" for name, y in self.multipliers.items())
+        return (f"t={self.time:.2f} s: equilibrium at centroid "
+                f"({self.centroid[0]:.2f}, {self.centroid[1]:.2f}) m; active rows: {rows}")
+
+
+def kkt_multipliers(qp: CbfQp, p: np.ndarray, result: QpResult) -> dict[str, float]:
+    """Multipliers of the active rows of eq. (19) at the solution ``result`` of state p.
+
+    Solves the stationarity P x + A_act^T y = 0 for y >= 0 by non-negative
+    least squares (equality rows, whose multiplier is free in sign, enter as
+    two columns of opposite sign). Returns {row name: y} for every active
+    row that is not an edge or box row."""
+    rows = qp.constraint_rows(p)
+    x = np.concatenate([result.u.reshape(-1), result.slack])
+    ax = rows.A @ x
+    scale = np.maximum(np.abs(rows.A).sum(axis=1), 1.0)
+    equality = np.isfinite(rows.lower) & (rows.lower == rows.upper)
+    upper_active = ax >= rows.upper - ACTIVE_ROW_TOL * scale
+    lower_active = np.isfinite(rows.lower) & ~equality & (ax <= rows.lower + ACTIVE_ROW_TOL * scale)
+    columns, signs, index = [], [], []
+    for r in np.flatnonzero(equality | upper_active | lower_active):
+        if equality[r]:
+            columns += [rows.A[r], -rows.A[r]]
+            signs += [1.0, -1.0]
+            index += [r, r]
+        else:
+            sign = 1.0 if upper_active[r] else -1.0
+            columns.append(sign * rows.A[r])
+            signs.append(sign)
+            index.append(r)
+    p_diag = np.r_[np.ones(8), 2.0 * qp.params.w1, 2.0 * qp.params.w2]
+    if not columns:
+        return {}
+    y, _ = nnls(np.array(columns).T, -p_diag * x)
+    out: dict[str, float] = {}
+    for value, r in zip(y, index):
+        name = rows.names[r]
+        if name.startswith(("edge", "box")) or value <= 0.0:
+            continue
+        out[name] = out.get(name, 0.0) + float(value)
+    return out
+
+
+def _obstacle_index(name: str, num_discs: int) -> int | None:
+    match = _OBSTACLE_NAME.search(name)
+    if match is None:
+        return None
+    kind, number = match.group(1), int(match.group(2)) - 1
+    return number if kind == "obstacle" else num_discs + number
+
+
+@dataclass
+class EscapeState:
+    """What the layer did, for the log and the metrics.
+
+    Attributes:
+        detections: every detected equilibrium, in time order.
+        unreachable: the planner proved at the start that no admissible
+            ring reaches the target.
+        gave_up_time: when the layer stopped escaping (unreachable: 0;
+            no route left or ``max_replans`` reached: that detection's time)
+            [s], or None.
+        routes: the routes planned, in order.
+    """
+
+    detections: list[Detection] = field(default_factory=list)
+    unreachable: bool = False
+    gave_up_time: float | None = None
+    routes: list[Route] = field(default_factory=list)
+
+
+class EscapeGuidance:
+    """Eq. (19) with the escape layer: the same QP, with a moving CLF target.
+
+    Args:
+        qp: the QP; its safety rows are used as they are.
+        params: the layer's settings; None turns the layer off (the plain QP,
+            with the detections still made and reported).
+        period: control period T [s].
+    """
+
+    def __init__(self, qp: CbfQp, params: EscapeParams | None, period: float) -> None:
+        self.qp, self.params, self.period = qp, params, period
+        qp_params = qp.params
+        self.target = np.array(qp_params.target, dtype=float)
+        self._clf = next(f for f in qp.families if isinstance(f, ClfTargetRows))
+        self._num_discs = qp_params.num_obstacles
+        self.obstacles: list[ConvexObstacle] = [
+            disc(c, r) for c, r in zip(qp_params.obstacle_centers, qp_params.obstacle_radii)]
+        self.obstacles += list(qp_params.polygon_obstacles)
+        self.hard_clearance = min_inradius(qp_params.edge_length, qp_params.delta_min,
+                                           qp_params.delta_max)
+        """Least centroid clearance of any admissible ring [m] (obstacles inflated)."""
+        self.preferred_clearance = qp_params.edge_length / math.sqrt(2.0)
+        """The square's circumradius [m]: it passes this in any orientation."""
+        settings = params or EscapeParams()
+        self._window = max(1, int(round(settings.stall_window / period)))
+        self._remaining: deque[float] = deque(maxlen=self._window + 1)
+        self._held: deque[bool] = deque(maxlen=self._window + 1)
+        self._walls: list[ConvexObstacle] = []
+        self._route: list[tuple[float, float]] | None = None  # the polyline being followed
+        self._lengths: list[float] = []  # its segment lengths [m]
+        self._tail: list[float] = []  # route length after each segment [m]
+        self._segment = 0
+        self._target_xy = (float(self.target[0]), float(self.target[1]))
+        self._lookahead = settings.lookahead
+        self._stall_progress = settings.stall_speed * self._window * period
+        self._short_of = qp_params.standoff_radius
+        """Stalls are looked for only farther than this from the target (as
+        the rest-based detector of mjsim.metrics does) [m]."""
+        self.state = EscapeState()
+        self.goal = self._target_xy
+        """The CLF target of the last step, (x, y) [m]."""
+        self._grid: ClearanceGrid | None = None
+        self._started = False
+
+    # ------------------------------------------------------------ planning
+
+    def _grid_for(self, centroid: np.ndarray) -> ClearanceGrid:
+        settings = self.params or EscapeParams()
+        grid = self._grid
+        inside = grid is not None and np.all(
+            (centroid >= grid.origin) & (centroid <= grid.origin + grid.resolution
+                                         * (np.array(grid.shape) - 1)))
+        if grid is None or not inside or len(grid.obstacles) != len(self.obstacles) + len(
+                self._walls):
+            points = np.array([centroid, self.target])
+            grid = ClearanceGrid(self.obstacles + self._walls, points, settings.resolution,
+                                 padding=2.0 * self.preferred_clearance + 1.0)
+            self._grid = grid
+        return grid
+
+    def _close_gaps(self, centroid: np.ndarray, obstacles: list[int]) -> None:
+        """Wall off the gaps between the obstacles that held the formation, so
+        the next route goes around them; the gaps nearest the target first,
+        and a wall only when the target stays reachable with it (the gap the
+        formation came in by, in a pocket of three, stays open: it is the
+        way back out). Walls only ever add, so the layer cannot loop."""
+        grid = self._grid_for(centroid)
+        walls = []
+        for a in range(len(obstacles)):
+            for b in range(a + 1, len(obstacles)):
+                wall = gap_obstacle(self.obstacles[obstacles[a]], self.obstacles[obstacles[b]])
+                if wall is not None:
+                    middle = np.mean(wall.array, axis=0)
+                    walls.append((float(np.linalg.norm(middle - self.target)), wall))
+        for _, wall in sorted(walls, key=lambda item: item[0]):
+            walled = grid.adding(wall)
+            if reachable(walled, centroid, self.target, self.hard_clearance):
+                grid = walled
+                self._walls.append(wall)
+        self._grid = grid
+
+    def _plan(self, centroid: np.ndarray) -> Route | None:
+        settings = self.params or EscapeParams()
+        return plan_route(self._grid_for(centroid), centroid, self.target, self.hard_clearance,
+                          self.preferred_clearance, settings.detour_weight)
+
+    def _start(self, centroid: np.ndarray) -> None:
+        self._started = True
+        if not self.obstacles:
+            return
+        grid = self._grid_for(centroid)
+        if not reachable(grid, centroid, self.target, self.hard_clearance):
+            self.state.unreachable = True
+            self.state.gave_up_time = 0.0
+
+    # ------------------------------------------------------------ the carrot
+
+    def _carrot(self, cx: float, cy: float) -> tuple[float, float, float]:
+        """The CLF target (x, y) [m] and the remaining route length [m] from
+        the centroid (cx, cy): the centroid is projected on the route (never
+        behind the segment it was last projected on) and the target is the
+        point ``lookahead`` further along (the route's end when nearer)."""
+        route = self._route
+        tx, ty = self._target_xy
+        if route is None:
+            return tx, ty, math.hypot(tx - cx, ty - cy)
+        best_d, best_k, best_s = math.inf, self._segment, 0.0
+        for k in range(self._segment, len(route) - 1):
+            (ax, ay), (bx, by) = route[k], route[k + 1]
+            ex, ey = bx - ax, by - ay
+            s = min(max(((cx - ax) * ex + (cy - ay) * ey) / max(ex * ex + ey * ey, 1e-18), 0.0),
+                    1.0)
+            dist = math.hypot(ax + s * ex - cx, ay + s * ey - cy)
+            if dist < best_d - 1e-12:
+                best_d, best_k, best_s = dist, k, s
+        k, s = best_k, best_s
+        self._segment = k
+        lengths, tail = self._lengths, self._tail  # per segment; length after segment k
+        remaining = (1.0 - s) * lengths[k] + tail[k] + best_d
+        ahead = self._lookahead + s * lengths[k]  # measured from route[k]
+        while k < len(route) - 1:
+            if ahead <= lengths[k]:
+                f = ahead / lengths[k]
+                (ax, ay), (bx, by) = route[k], route[k + 1]
+                return ax + f * (bx - ax), ay + f * (by - ay), remaining
+            ahead -= lengths[k]
+            k += 1
+        return tx, ty, remaining
+
+    # ------------------------------------------------------------ the step
+
+    def solve(self, p: np.ndarray, time: float) -> QpResult:
+        """One control step at positions p (4, 2) [m] and time [s]."""
+        (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.tolist()
+        cx, cy = 0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4)
+        if not self._started:
+            self._start(np.array([cx, cy]))
+        gx, gy, remaining = self._carrot(cx, cy)
+        self.goal = (gx, gy)
+        self._clf.target = self.goal
+        result = self.qp.solve(p)
+        self._remaining.append(remaining)
+        self._held.append(float(result.slack[0]) > SLACK_TOL)
+        if (len(self._remaining) > self._window and remaining > self._short_of
+                and self._remaining[0] - remaining < self._stall_progress and all(self._held)):
+            centroid = np.array([cx, cy])
+            multipliers = kkt_multipliers(self.qp, p, result)
+            holding = [n for n in multipliers if n != "clf_target" and n != "clf_circle"]
+            if holding:
+                self._detected(p, time, centroid, multipliers)
+            else:  # slow, but held by nothing: look again a tenth of a window later
+                for _ in range(max(1, self._window // 10)):
+                    self._remaining.popleft()
+                    self._held.popleft()
+        return result
+
+    def _detected(self, p: np.ndarray, time: float, centroid: np.ndarray,
+                  multipliers: dict[str, float]) -> None:
+        obstacles = sorted({i for name in multipliers
+                            if (i := _obstacle_index(name, self._num_discs)) is not None})
+        detection = Detection(time, centroid.copy(), multipliers, tuple(obstacles))
+        self.state.detections.append(detection)
+        self._remaining.clear()
+        self._held.clear()
+        if self.params is None or self.state.gave_up_time is not None:
+            return
+        if len(self.state.detections) > self.params.max_replans:
+            self.state.gave_up_time = time
+            return
+        self._close_gaps(centroid, obstacles)
+        route = self._plan(centroid)
+        if route is None:
+            self.state.gave_up_time = time
+            return
+        self.state.routes.append(route)
+        self._route = [(float(x), float(y)) for x, y in route.points]
+        self._lengths = [math.hypot(b[0] - a[0], b[1] - a[1])
+                         for a, b in zip(self._route, self._route[1:])]
+        self._tail = [sum(self._lengths[k + 1:]) for k in range(len(self._lengths))]
+        self._segment = 0

@@ -1,0 +1,206 @@
+"""The escape layer (controllers/escape.py) against constructed equilibria,
+an independent QP solver, and the QP without it.
+
+- KKT multipliers against cvxpy's duals of the same rows;
+- a formation pressed symmetrically against one disc, and one held in a
+  pocket between two: detected from the KKT conditions before the
+  rest-based detector fires, with the right rows active; with the escape
+  layer both arrive;
+- an enclosed target: unreachable, deadlock, exit 4, in both runners, safely;
+- the escape changes no safety row: every row but the CLF target's equals
+  the plain QP's at the same state.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers.cbf_qp import CbfQp, QpParams
+from controllers.escape import EscapeGuidance, EscapeParams, kkt_multipliers
+from mjsim.cli import EXIT_STUCK, main
+from mjsim.kinematic import run_kinematic
+from mjsim.metrics import compute_metrics, min_clearance
+from mjsim.scenario import parse_scenario
+
+SQUARE = [[0.0, 1.0], [0.0, -1.0], [2.0, -1.0], [2.0, 1.0]]  # centroid (1, 0), side 2
+
+
+def scenario(obstacles: list[tuple[tuple[float, float], float]], target=(10.0, 0.0),
+             duration: float = 30.0, mode: str = "route"):
+    raw = {
+        "name": "constructed",
+        "formation": {"positions": SQUARE},
+        "target": {"position": list(target), "standoff_radius": 2 ** 0.5},
+        "obstacles": [{"center": list(c), "radius": r} for c, r in obstacles],
+        "sim": {"duration": duration},
+        "escape": {"mode": mode},
+    }
+    return parse_scenario(raw)
+
+
+POCKET = [((5.5, 1.3), 1.0), ((5.5, -1.3), 1.0)]
+"""Two discs 0.6 m apart, less than twice the least inradius of any
+admissible ring (2 x 0.484 m): the plain QP stops in the pocket between them."""
+
+
+def pressed_state(h: float = 1e-3):
+    """The square pressed symmetrically against one disc straight ahead of
+    it: its right edge (x = 2) h [m] from a disc of radius 1.5 centred on
+    the line to the target (y = 0). Returns (params, p)."""
+    params = QpParams(edge_length=2.0, target=(10.0, 0.0), standoff_radius=2 ** 0.5,
+                      obstacle_centers=((2.0 + h + 1.5, 0.0),), obstacle_radii=(1.5,),
+                      sampled_data_period=0.01)
+    return params, np.array(SQUARE, dtype=float)
+
+
+def test_symmetric_press_is_an_equilibrium_the_detector_flags():
+    params, p = pressed_state()
+    qp = CbfQp(params)
+    guide = EscapeGuidance(qp, None, 0.01)  # detect only
+    window = int(round(EscapeParams().stall_window / 0.01))
+    for k in range(window + 2):
+        result = guide.solve(p, 0.01 * k)
+    # The QP's answer at this state is rest: the CLF row's pull is cancelled.
+    assert np.abs(result.u).max() < 1e-3
+    assert result.slack[0] > 1.0
+    assert len(guide.state.detections) == 1
+    detection = guide.state.detections[0]
+    assert detection.time == pytest.approx(0.01 * window)  # W after the first sample
+    assert "obstacle1" in detection.multipliers and detection.obstacles == (0,)
+    # The slack column of the CLF row: y_clf = 2 w1 zeta_1 (module docstring).
+    assert detection.multipliers["clf_target"] == pytest.approx(2 * params.w1 * result.slack[0],
+                                                                rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def pocket_run():
+    s = scenario(POCKET, mode="off")
+    log = run_kinematic(s)
+    return s, log, compute_metrics(log, s)
+
+
+def test_pocket_equilibrium_is_detected_before_rest(pocket_run):
+    s, log, m = pocket_run
+    assert m["deadlock"] is True and m["converged"] is False
+    detected = m["equilibria_detected_s"]
+    assert detected, "no KKT detection"
+    rest = m["deadlock_at_rest_s"]
+    assert rest is not None and detected[0] < rest - 1.0
+    assert m["deadlock_time_s"] == pytest.approx(m["equilibrium_at_end_s"])
+    assert m["deadlock_time_s"] == pytest.approx(detected[0])
+    # The obstacles the formation is held by, by the rows the detector reported.
+    event = next(e for e in log.events if "equilibrium at centroid" in e)
+    active = {part.split(" (")[0].strip() for part in event.split("active rows: ")[1].split("),")}
+    assert {"obstacle1", "obstacle2"} <= active
+
+
+def _cvxpy_duals(qp: CbfQp, p: np.ndarray):
+    cp = pytest.importorskip("cvxpy")
+    params = qp.params
+    rows = qp.constraint_rows(p)
+    x = cp.Variable(10)
+    objective = cp.sum_squares(x[:8]) / 2 + params.w1 * x[8] ** 2 + params.w2 * x[9] ** 2
+    finite_l = np.isfinite(rows.lower)
+    cons = [rows.A @ x <= rows.upper, rows.A[finite_l] @ x >= rows.lower[finite_l]]
+    cp.Problem(cp.Minimize(objective), cons).solve(solver=cp.CLARABEL)
+    return rows, x.value, cons[0].dual_value
+
+
+@pytest.mark.parametrize("case", ["pressed", "pocket"])
+def test_kkt_multipliers_match_an_independent_solver(pocket_run, case):
+    if case == "pressed":
+        params, p = pressed_state()
+    else:
+        params = QpParams(edge_length=2.0, target=(10.0, 0.0), standoff_radius=2 ** 0.5,
+                          obstacle_centers=((5.5, 1.3), (5.5, -1.3)), obstacle_radii=(1.0, 1.0),
+                          sampled_data_period=0.01)
+        p = pocket_run[1].p[-1]
+    qp = CbfQp(params)
+    result = qp.solve(p)
+    y = kkt_multipliers(qp, p, result)
+    rows, x, duals = _cvxpy_duals(qp, p)
+    np.testing.assert_allclose(x[:8], result.u.ravel(), atol=1e-4)
+    assert y, "no active row"
+    for name, value in y.items():
+        r = rows.names.index(name)
+        assert value == pytest.approx(duals[r], rel=1e-2, abs=1e-2), name
+    # and every row the independent solver finds holding is reported
+    for r, name in enumerate(rows.names):
+        if duals[r] > 1e-1 and not name.startswith(("edge", "box")):
+            assert name in y, name
+
+
+def test_escape_arrives_where_the_plain_qp_stops():
+    s = scenario(POCKET, duration=45.0)
+    log = run_kinematic(s)
+    m = compute_metrics(log, s)
+    assert m["converged"] is True and m["deadlock"] is False
+    assert m["equilibria_detected_s"] and m["escape"] == "route"
+    assert min_clearance(m) > 0
+    # the CLF target moved along a route and came back to the target
+    assert np.max(np.abs(log.extra["clf_target"][:, 1])) > 1.0
+    np.testing.assert_allclose(log.extra["clf_target"][-1], s.target.position)
+
+
+def test_escape_changes_only_the_clf_target_row():
+    s = scenario(POCKET)
+    from mjsim.guidance import qp_params
+
+    params = qp_params(s, with_safety=False, sampled_data=True)
+    guided, plain = CbfQp(params), CbfQp(params)
+    guide = EscapeGuidance(guided, EscapeParams(stall_window=0.2), 0.01)
+    rng = np.random.default_rng(0)
+    p = np.array(SQUARE, dtype=float)
+    moved_target = False
+    for k in range(1200):
+        guide.solve(p, 0.01 * k)
+        a, b = guided.constraint_rows(p), plain.constraint_rows(p)
+        keep = [i for i, n in enumerate(a.names) if n != "clf_target"]
+        np.testing.assert_array_equal(a.A[keep], b.A[keep])
+        np.testing.assert_array_equal(a.upper[keep], b.upper[keep])
+        np.testing.assert_array_equal(a.lower[keep], b.lower[keep])
+        moved_target |= guide.goal != tuple(s.target.position)
+        # march the formation along with the plain QP's answer (plus a little noise)
+        p = p + 0.01 * guided.solve(p).u + rng.normal(0.0, 1e-4, (1, 2))
+    assert moved_target, "the escape never engaged, so nothing was compared"
+
+
+ENCLOSED = [((10.0 + 3.2 * np.cos(a), 3.2 * np.sin(a)), 0.9)
+            for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False)]
+"""Eight discs of radius 0.9 on a circle of radius 3.2 around the target:
+neighbouring surfaces 0.65 m apart, narrower than any admissible ring."""
+
+
+def _enclosed_file(tmp_path: Path) -> str:
+    lines = ['name = "enclosed"', "[formation]", f"positions = {SQUARE}", "[target]",
+             "position = [10.0, 0.0]", "standoff_radius = 1.4142135623730951"]
+    for (x, y), r in ENCLOSED:
+        lines += ["[[obstacles]]", f"center = [{x}, {y}]", f"radius = {r}"]
+    lines += ["[sim]", "duration = 20.0"]
+    path = tmp_path / "enclosed.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+@pytest.mark.parametrize("command", ["kinematic", "fly"])
+def test_enclosed_target_is_reported_unreachable_and_exits_4(tmp_path, capsys, monkeypatch,
+                                                             command):
+    import mjsim.jobs
+
+    for name in ("write_paper_figures", "fig_edge_drift", "fig_paths_overlay"):
+        monkeypatch.setattr(mjsim.jobs, name, lambda *args, **kwargs: None)
+    out = tmp_path / command
+    code = main([command, _enclosed_file(tmp_path), "--out", str(out)])
+    err = capsys.readouterr().err
+    m = json.loads((out / "metrics.json").read_text())
+    assert code == EXIT_STUCK
+    assert m["unreachable"] is True and m["deadlock"] is True
+    assert m["deadlock_time_s"] <= 20.0
+    assert "unreachable" in err
+    assert min(m["obstacle_clearance_min_m"]) > 0
+    if command == "fly":
+        assert m["collisions"] == 0
