@@ -373,3 +373,18 @@ class EscapeGuidance:
                          for a, b in zip(self._route, self._route[1:])]
         self._tail = [sum(self._lengths[k + 1:]) for k in range(len(self._lengths))]
         self._segment = 0
+
+
+class PlainGuidance:
+    """Eq. (19) alone, behind the interface of :class:`EscapeGuidance`: no
+    detection and no escape (``--paper-exact`` runs this)."""
+
+    def __init__(self, qp: CbfQp) -> None:
+        self.qp = qp
+        self.state = EscapeState()
+        self.goal = (float(qp.params.target[0]), float(qp.params.target[1]))
+        self.hard_clearance = 0.0
+
+    def solve(self, p: np.ndarray, time: float) -> QpResult:
+        """One control step at positions p (4, 2) [m]; ``time`` is unused."""
+        return self.qp.solve(p)

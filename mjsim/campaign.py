@@ -70,7 +70,7 @@ from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario, ScenarioError, load_scenario, scenario_to_toml
 
 MODES = ("kinematic", "fly")
-GUIDANCE_DEFAULT, GUIDANCE_PAPER_EXACT = "default", "paper_exact"
+GUIDANCE_DEFAULT, GUIDANCE_PAPER_EXACT, GUIDANCE_NO_ESCAPE = "default", "paper_exact", "no_escape"
 DEFAULT_DURATION_S = 60.0
 TRAJECTORY_RATE_HZ = 5.0
 """Sample rate of the light trajectory stored per run [Hz]."""
@@ -201,6 +201,7 @@ def _tasks(scenarios: Sequence[CampaignScenario], modes: Sequence[str],
 
 def run_campaign(scenarios: Sequence[CampaignScenario], out: Path, *,
                  modes: Sequence[str] = MODES, paper_exact: bool = False,
+                 no_escape: bool = False,
                  source_settings: str = "", prepare: Callable[[], None] | None = None,
                  workers: int | None = None, scheduler: str | None = None,
                  force: bool = False, progress: bool = True, report: bool = True,
@@ -212,6 +213,8 @@ def run_campaign(scenarios: Sequence[CampaignScenario], out: Path, *,
         out: Output folder (created).
         modes: Subset of :data:`MODES`.
         paper_exact: Eq. (19) as printed in both modes.
+        no_escape: The scenarios fly without the escape layer (their
+            ``escape.mode`` is "off"; this only labels the campaign).
         source_settings: TOML naming where the scenarios come from (generator
             options and seed, or a folder); part of the campaign's settings.
         prepare: Called once the folder is accepted, before any run (writes
@@ -233,7 +236,8 @@ def run_campaign(scenarios: Sequence[CampaignScenario], out: Path, *,
     if duplicate is not None:
         raise BatchInputError(f"--scenarios: two scenarios are named {duplicate!r}")
     durations = {s.scenario.sim.duration for s in scenarios}
-    guidance = GUIDANCE_PAPER_EXACT if paper_exact else GUIDANCE_DEFAULT
+    guidance = (GUIDANCE_PAPER_EXACT if paper_exact
+                else GUIDANCE_NO_ESCAPE if no_escape else GUIDANCE_DEFAULT)
     settings = (f"[campaign]\nguidance = \"{guidance}\"\n"
                 f"duration_s = {', '.join(repr(d) for d in sorted(durations))}\n"
                 + source_settings)
@@ -265,8 +269,10 @@ def run_campaign(scenarios: Sequence[CampaignScenario], out: Path, *,
 # ---------------------------------------------------------------- scenario sources
 
 
-def load_scenario_folder(folder: Path, duration: float) -> list[CampaignScenario]:
-    """Every ``*.toml`` of ``folder`` (sorted), validated, with ``sim.duration`` = duration.
+def load_scenario_folder(folder: Path, duration: float,
+                         overrides: dict[str, Any] | None = None) -> list[CampaignScenario]:
+    """Every ``*.toml`` of ``folder`` (sorted), validated, with ``sim.duration`` = duration
+    and ``overrides`` (``section.key``: value) applied.
 
     Raises:
         BatchInputError: not a folder, no TOML in it, or a bad file (one line
@@ -280,14 +286,16 @@ def load_scenario_folder(folder: Path, duration: float) -> list[CampaignScenario
     entries = []
     for path in paths:
         try:
-            scenario = load_scenario(path).with_overrides(**{"sim.duration": duration})
+            scenario = load_scenario(path).with_overrides(
+                **{"sim.duration": duration, **(overrides or {})})
         except ScenarioError as err:
             raise BatchInputError(f"--scenarios: '{path}': {err}") from None
         entries.append(CampaignScenario(path.stem, path, scenario))
     return entries
 
 
-def generated_scenarios(args: argparse.Namespace, out: Path, duration: float
+def generated_scenarios(args: argparse.Namespace, out: Path, duration: float,
+                        overrides: dict[str, Any] | None = None
                         ) -> tuple[list[CampaignScenario], str, Callable[[], None]]:
     """The generator's scenarios for the command line: entries, settings TOML, and
     the writer of ``DIR/scenarios`` (called once the folder is accepted)."""
@@ -297,7 +305,8 @@ def generated_scenarios(args: argparse.Namespace, out: Path, duration: float
     n = _whole(args.n, "--n", minimum=1)
     seed = 0 if args.seed is None else _whole(args.seed, "--seed", minimum=0)
     try:
-        base = load_scenario(args.base).with_overrides(**{"sim.duration": duration})
+        base = load_scenario(args.base).with_overrides(
+            **{"sim.duration": duration, **(overrides or {})})
     except ScenarioError as err:
         raise BatchInputError(f"--base: {err}") from None
     scenarios = generate_scenarios(base, options, n, seed)
@@ -343,6 +352,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="kinematic model, MuJoCo physics, or both (default)")
     parser.add_argument("--paper-exact", action="store_true",
                         help="eq. (19) exactly as printed, in both modes")
+    parser.add_argument("--no-escape", action="store_true",
+                        help="the plain QP: every scenario with escape.mode = \"off\"")
     add_batch_arguments(parser, "campaign", f"{DEFAULT_DURATION_S:g}")
     add_generator_arguments(parser)
     parser.set_defaults(func=campaign_command)
@@ -352,17 +363,18 @@ def _scenario_source(args: argparse.Namespace, duration: float
                      ) -> tuple[list[CampaignScenario], str, Callable[[], None] | None]:
     from mjsim.generator import given_options
 
+    overrides = {"escape.mode": "off"} if args.no_escape else {}
     if args.scenarios is not None:
         extra = [o for o, v in (("--n", args.n), ("--seed", args.seed), ("--base", args.base))
                  if v is not None] + given_options(args)
         if extra:
             raise BatchInputError(f"{extra[0]}: not used with --scenarios "
                                   f"(got {extra[0]} with --scenarios {args.scenarios})")
-        entries = load_scenario_folder(Path(args.scenarios), duration)
+        entries = load_scenario_folder(Path(args.scenarios), duration, overrides)
         return entries, "[scenarios]\nsource = \"folder\"\n", None
     if args.n is None:
         raise BatchInputError("--n: required (or --scenarios FOLDER)")
-    return generated_scenarios(args, Path(args.out), duration)
+    return generated_scenarios(args, Path(args.out), duration, overrides)
 
 
 def campaign_command(args: argparse.Namespace) -> int:
@@ -374,7 +386,8 @@ def campaign_command(args: argparse.Namespace) -> int:
         entries, source, prepare = _scenario_source(args, duration)
         modes = MODES if args.mode == "both" else (args.mode,)
         result = run_campaign(entries, Path(args.out), modes=modes,
-                              paper_exact=args.paper_exact, source_settings=source,
+                              paper_exact=args.paper_exact, no_escape=args.no_escape,
+                              source_settings=source,
                               prepare=prepare, workers=workers, scheduler=args.scheduler,
                               force=args.force)
     except ScenarioError as err:  # BatchInputError and GeneratorError included

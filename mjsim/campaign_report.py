@@ -18,6 +18,7 @@ import numpy as np
 from mjsim.batch_store import BatchFolder, RunOutcome
 from mjsim.campaign import (
     FAILED,
+    GUIDANCE_NO_ESCAPE,
     GUIDANCE_PAPER_EXACT,
     MODES,
     read_trajectory,
@@ -74,7 +75,8 @@ def _worst_first(runs: Sequence[RunOutcome]) -> list[RunOutcome]:
 def rerun_command(run: RunOutcome) -> str:
     """The command that re-flies one run on its own, with log and figures."""
     command = "kinematic" if _mode(run) == "kinematic" else "fly"
-    flag = " --paper-exact" if run.spec.columns.get("guidance") == GUIDANCE_PAPER_EXACT else ""
+    flag = {GUIDANCE_PAPER_EXACT: " --paper-exact", GUIDANCE_NO_ESCAPE: " --no-escape"}.get(
+        str(run.spec.columns.get("guidance")), "")
     return (f"mjsim {command} {run.spec.columns['scenario_file']}{flag} "
             f"--out out/{run.spec.run_id}")
 
@@ -89,8 +91,10 @@ def summary_text(outcomes: Sequence[RunOutcome], code: dict[str, str], guidance:
                  durations: Sequence[float]) -> str:
     """Markdown: counts per mode, worst clearance, worst cases with re-run commands."""
     scenarios = {str(r.spec.columns["scenario"]) for r in outcomes}
-    law = ("eq. (19) exactly as printed (--paper-exact)" if guidance == GUIDANCE_PAPER_EXACT
-           else "default (the scenario's safety settings in physics runs)")
+    law = {GUIDANCE_PAPER_EXACT: "eq. (19) exactly as printed (--paper-exact)",
+           GUIDANCE_NO_ESCAPE: "default without the escape layer (--no-escape)"}.get(
+        guidance, "default (sampled-data rows, the escape layer, and the scenario's safety "
+                  "settings in physics runs)")
     lines = [
         f"# Campaign: {len(scenarios)} scenarios, {len(outcomes)} runs", "",
         f"Guidance: {law}. {', '.join(f'{d:g}' for d in durations)} s simulated per run; "
@@ -229,7 +233,8 @@ def write_report(outcomes: Sequence[RunOutcome], folder: BatchFolder, guidance: 
         for ax, run in zip(thumbs, shown):
             if _thumbnail(ax, run, folder):
                 ax.set_axis_on()
-    law = "paper-exact eq. (19)" if guidance == GUIDANCE_PAPER_EXACT else "default guidance"
+    law = {GUIDANCE_PAPER_EXACT: "paper-exact eq. (19)",
+           GUIDANCE_NO_ESCAPE: "default guidance, no escape"}.get(guidance, "default guidance")
     fig.suptitle(f"campaign ({law}): {len(outcomes)} runs; "
                  + (f"{len(shown)} of the {len(bad)} runs that did not arrive safely shown, "
                     "worst first" if bad else "every run arrived safely"), fontsize=11)

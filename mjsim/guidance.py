@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from controllers.cbf_qp import QpParams
-from controllers.escape import EscapeGuidance, EscapeParams
+from controllers.escape import EscapeGuidance, EscapeParams, PlainGuidance
 from mjsim.scenario import Scenario
 
 
@@ -72,7 +72,7 @@ def escape_params(scenario: Scenario, paper_exact: bool = False) -> EscapeParams
                         detour_weight=e.detour_weight, max_replans=int(e.max_replans))
 
 
-def escape_extra(guide: EscapeGuidance, enabled: bool) -> tuple[dict[str, np.ndarray], list[str]]:
+def escape_extra(guide: EscapeGuidance | PlainGuidance, enabled: bool) -> tuple[dict[str, np.ndarray], list[str]]:
     """The escape layer's record for a run log: ``extra`` entries and event lines.
 
     ``escape_detections_s``: time of each detected equilibrium [s];

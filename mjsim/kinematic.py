@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from controllers.cbf_qp import CbfQp
-from controllers.escape import EscapeGuidance
+from controllers.escape import EscapeGuidance, PlainGuidance
 from controllers.geometry import project_edges
 from mjsim.guidance import escape_extra, escape_params, guidance_name, qp_params
 from mjsim.runlog import RunLog
@@ -50,7 +50,7 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
     params = qp_params(scenario, with_safety, sampled_data=not paper_exact)
     qp = CbfQp(params) if qp is None else qp
     escape = escape_params(scenario, paper_exact)
-    guide = EscapeGuidance(qp, escape, dt)
+    guide = PlainGuidance(qp) if paper_exact else EscapeGuidance(qp, escape, dt)
     margin = scenario.safety.obstacle_margin if with_safety else 0.0
     d = scenario.edge_length
     m_obs = len(scenario.obstacles)

@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 
 from controllers.cbf_qp import CbfQp
-from controllers.escape import EscapeGuidance
+from controllers.escape import EscapeGuidance, PlainGuidance
 from controllers.flight import FlightController, FlightGains
 from controllers.flight_compiled import make_flight_kernel, resolve_flight_kernel
 from controllers.geometry import (
@@ -176,7 +176,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     qp = CbfQp(qp_params(scenario, options.with_safety, sampled_data=options.with_safety,
                          projection_allowance=False)) if qp is None else qp
     escape = escape_params(scenario, paper_exact=not options.with_safety)
-    guide = EscapeGuidance(qp, escape, 1.0 / scenario.guidance.control_rate)
+    guide = (EscapeGuidance(qp, escape, 1.0 / scenario.guidance.control_rate)
+             if options.with_safety else PlainGuidance(qp))
     controller = FlightController(plant.params, flight_gains(scenario, compensation),
                                   payload_share=plant.payload_mass / 4)
 

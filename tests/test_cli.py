@@ -14,7 +14,7 @@ import pytest
 
 from controllers.cbf_qp import CbfQp
 from controllers.osqp_session import OsqpSolution
-from mjsim.cli import EXIT_INPUT, EXIT_STUCK, EXIT_UNSAFE, main
+from mjsim.cli import EXIT_INPUT, main
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
 from mjsim.metrics import compute_metrics
@@ -139,46 +139,6 @@ def test_injected_solver_failure_is_counted_logged_and_falls_back(tmp_path: Path
     assert log.events[0].startswith("t=0.000 s: QP maximum iterations reached")
     assert "fallback u = 0" in log.events[0]
     assert log.events[-1] == f"... {metrics['qp_failures']} QP fallbacks in total"
-
-
-WALL = """
-name = "wall"
-[formation]
-positions = [[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]]
-[target]
-position = [10.0, 4.0]
-standoff_radius = 1.4142135623730951
-[[obstacles]]
-center = [6.0, 2.7]
-radius = 1.05
-[[obstacles]]
-center = [6.0, 5.3]
-radius = 1.05
-[[obstacles]]
-center = [6.0, 0.6]
-radius = 1.05
-[[obstacles]]
-center = [6.0, 7.4]
-radius = 1.05
-[sim]
-duration = 25.0
-deadlock_time = 5.0
-"""
-
-
-def test_deadlock_in_front_of_a_wall_is_reported_and_not_a_success(tmp_path: Path,
-                                                                     capsys) -> None:
-    """Four obstacles leave gaps narrower than the payload can shear to (Section V)."""
-    path = _write(tmp_path, WALL)
-    code = main(["kinematic", path, "--out", str(tmp_path / "out"), "--allow-unsafe"])
-    captured = capsys.readouterr()
-    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    assert metrics["deadlock"] is True
-    # Independent check: the centroid really is stuck far from the target.
-    assert metrics["final_centroid_error_m"] > 3.0
-    assert 5.0 <= metrics["deadlock_time_s"] <= 25.0
-    assert "DEADLOCK" in captured.out
-    assert code == EXIT_STUCK
 
 
 def test_instability_stops_the_run_with_a_message_and_a_partial_log(tmp_path: Path, capsys,

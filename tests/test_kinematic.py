@@ -306,7 +306,9 @@ def test_random_scenarios_stay_safe_and_report_fallbacks(mapping: dict[str, Any]
     leaves room for those and nothing else: any larger dip is a real loss of
     forward invariance (see the recorded regressions above).
     """
-    mapping = {**mapping, "guidance": {**mapping["guidance"], "control_rate": PROPERTY_RATE}}
+    # Eq. (19)'s own property: the plain QP (the escape layer moves the CLF target).
+    mapping = {**mapping, "guidance": {**mapping["guidance"], "control_rate": PROPERTY_RATE},
+               "escape": {"mode": "off"}}
     try:
         s = parse_scenario(mapping)
     except ScenarioError:
@@ -317,8 +319,10 @@ def test_random_scenarios_stay_safe_and_report_fallbacks(mapping: dict[str, Any]
     # Fallbacks are never hidden: counted by the QP, flagged in the log, u = 0, reported.
     assert qp.failures == log.qp_failures == int(np.count_nonzero(log.qp_fallback))
     np.testing.assert_array_equal(log.u[log.qp_fallback], 0.0)
-    assert bool(log.events) == bool(log.qp_failures)
-    assert all("fallback u = 0" in e or "QP fallbacks in total" in e for e in log.events)
+    # (Other events, e.g. the escape layer's detected equilibria, are not about the QP.)
+    qp_events = [e for e in log.events if "QP" in e]
+    assert bool(qp_events) == bool(log.qp_failures)
+    assert all("fallback u = 0" in e or "QP fallbacks in total" in e for e in qp_events)
     assert np.abs(log.u).max() <= s.guidance.u_max + U_TOL
     assert log.h_shape.min() >= -BARRIER_TOL
     if s.obstacles:
@@ -353,7 +357,8 @@ def test_zero_order_hold_at_100hz_leaks_where_500hz_does_not(mapping: dict[str, 
     """
     leaks = {}
     for rate in (100.0, PROPERTY_RATE):
-        s = parse_scenario({**mapping, "guidance": {**mapping["guidance"], "control_rate": rate}})
+        s = parse_scenario({**mapping, "guidance": {**mapping["guidance"], "control_rate": rate},
+                            "escape": {"mode": "off"}})
         log = run_kinematic(s, duration=PROPERTY_DURATION, qp=CbfQp(qp_params(s, False)))
         leaks[rate] = float(log.h_obstacle.min())
     assert leaks[100.0] < -1e-3

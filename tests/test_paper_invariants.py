@@ -53,7 +53,10 @@ target at 25 s (measured; 3.4 m at 10 s) and converges by 100 s (README:
 
 @pytest.fixture(scope="module")
 def prefix():
-    scenario = load_scenario()
+    # The README's column is the paper's route, flown without the escape layer
+    # (which leaves the O2-O3 saddle at 8.3 s for a route round O2; README,
+    # "Escaping the QP's equilibria").
+    scenario = load_scenario().with_overrides(**{"escape.mode": "off"})
     log = run_physics(scenario, PhysicsOptions(duration=PREFIX_S, record_state=False))
     return scenario, log, compute_metrics(log, scenario)
 
