@@ -702,7 +702,7 @@ class _Table:
     def finish(self) -> None:
         unknown = sorted(set(self.raw) - self.used)
         if unknown:
-            raise ScenarioError(f"{self.key(unknown[0])}: unknown key (value {self.raw[unknown[0]]!r})")
+            raise ScenarioError(f"{self.key(unknown[0])}: unknown key (got {self.raw[unknown[0]]!r})")
 
 
 _REQUIRED = object()

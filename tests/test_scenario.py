@@ -133,13 +133,13 @@ def with_obstacle(entry: dict[str, Any], index: int = 1) -> dict[str, Any]:
 
 BAD_CASES = [
     # (id, mapping, expected key prefix, exact message fragment)
-    ("unknown-top", changed("colour", "red"), "colour", "colour: unknown key (value 'red')"),
+    ("unknown-top", changed("colour", "red"), "colour", "colour: unknown key (got 'red')"),
     ("unknown-table", changed("guidance.etta", 5.0), "guidance.etta",
-     "guidance.etta: unknown key (value 5.0)"),
+     "guidance.etta: unknown key (got 5.0)"),
     ("unknown-obstacle-key", changed("obstacles.1.radious", 0.5), "obstacles[1].radious",
-     "obstacles[1].radious: unknown key (value 0.5)"),
+     "obstacles[1].radious: unknown key (got 0.5)"),
     ("unknown-section", changed("physics", {"g": 9.81}), "physics",
-     "physics: unknown key (value {'g': 9.81})"),
+     "physics: unknown key (got {'g': 9.81})"),
     ("missing-target", changed("target", DELETE), "target", "target: missing required key"),
     ("missing-radius", changed("obstacles.0.radius", DELETE), "obstacles[0].radius",
      "obstacles[0].radius: missing required key"),
@@ -187,7 +187,7 @@ BAD_CASES = [
     ("square-heading-nan", changed("formation", {**SQUARE, "heading": math.nan}),
      "formation.heading", "formation.heading: must be finite, got nan"),
     ("square-unknown-key", changed("formation", {**SQUARE, "yaw": 0.3}),
-     "formation.yaw", "formation.yaw: unknown key (value 0.3)"),
+     "formation.yaw", "formation.yaw: unknown key (got 0.3)"),
     ("square-too-long", changed("formation", {**SQUARE, "edge_length": 1.9}),
      "guidance.delta_max", "guidance.delta_max: must be < 2 d = 3.7999"),
     ("overlap-obstacle", changed("obstacles.0.center", [3.2, 4.0]), "obstacles[0]",
@@ -255,7 +255,7 @@ BAD_CASES = [
     ("box-yaw-string", with_obstacle({**BOX, "yaw": "0.3"}), "obstacles[1].yaw",
      "obstacles[1].yaw: expected a number, got '0.3'"),
     ("box-with-radius", with_obstacle({**BOX, "radius": 0.5}), "obstacles[1].radius",
-     "obstacles[1].radius: unknown key (value 0.5)"),
+     "obstacles[1].radius: unknown key (got 0.5)"),
     ("polygon-with-center", with_obstacle({**TRIANGLE, "center": [5.0, 6.0]}),
      "obstacles[1].center", "obstacles[1].center: unknown key"),
     ("box-height-zero", with_obstacle({**BOX, "height": 0.0}), "obstacles[1].height",
@@ -571,6 +571,10 @@ def test_with_overrides_applies_and_keeps_the_original() -> None:
     ({"guidance.delta_min": 3.0}, "formation.positions: start not in the safe set: |p_13|"),
     ({"formation.positions": tuple(tuple(q) for q in BOWTIE)},
      "formation.positions: must be a convex ring in ring order"),
+    ({"escape.mode": "maybe"}, "escape.mode: must be one of route, off (got 'maybe')"),
+    ({"escape.max_replans": 2.5}, "escape.max_replans: must be a whole number >= 0 (got 2.5)"),
+    ({"escape.stall_window": 0.0}, "escape.stall_window: must be positive (got 0.0)"),
+    ({"escape.detour_weight": -1.0}, "escape.detour_weight: must be >= 0 (got -1.0)"),
 ])
 def test_with_overrides_revalidates(changes: dict[str, Any], fragment: str) -> None:
     with pytest.raises(ScenarioError) as info:
