@@ -233,7 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_render_arguments(p)
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("sweep", help="payload-mass sweep (local pool or Dask cluster)")
+    p = sub.add_parser("sweep", help="physics runs over a grid of scenario keys "
+                                     "(local pool or Dask cluster)")
     _add_sweep_arguments(p)
 
     p = sub.add_parser("campaign", help="a guidance law over many scenarios (generated or "

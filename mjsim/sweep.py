@@ -1,4 +1,12 @@
-"""``mjsim sweep``: physics runs over a payload mass x compensation grid.
+"""``mjsim sweep``: physics runs over a grid of scenario keys.
+
+``--set KEY=SPEC`` sweeps any scalar scenario key (a dotted TOML path such
+as ``payload.mass``, ``flight.velocity_gain`` or ``guidance.control_rate``)
+over a list ``a,b,c`` or a range ``start:stop:step``; several ``--set`` give
+the grid product, and every key not swept keeps the scenario's value.
+``--payload-mass SPEC`` and ``--compensation MODES`` are aliases of
+``--set payload.mass=SPEC`` and ``--set flight.compensation=MODES``. Every
+grid point is validated like a scenario file before any run starts.
 
 Each run is the flight of ``mjsim fly`` (same runs, same metric set including
 ``deviation_from_kinematic_max_m``) without its log, figures or video. Runs,
@@ -6,20 +14,23 @@ executors (local process pool or Dask cluster), the atomic store and resume
 are :mod:`mjsim.batch`'s; this module is the grid and its command.
 
 Layout of ``DIR``: see :mod:`mjsim.batch_store`, with manifest ``sweep.json``
-(settings: the resolved scenario TOML; plus the grid), run ids such as
-``m0.5-feedforward``, and ``report.png``, ``summary.md`` (plots and per-mode
-largest safe mass, :mod:`mjsim.sweep_report`). A folder of another scenario
-or code version is refused unless ``--force``.
+(settings: the resolved scenario TOML; plus the grid), one ``results.csv``
+column per swept key named by the key, run ids such as
+``payload.mass=0.5,flight.compensation=feedforward``, and ``report.png``,
+``summary.md`` (:mod:`mjsim.sweep_report`). A folder of another scenario or
+code version is refused unless ``--force``.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +40,7 @@ from mjsim.batch import (
     BatchInputError,
     BatchResult,
     RunOutcome,
+    RunOutput,
     RunSpec,
     RunTask,
     add_batch_arguments,
@@ -43,14 +55,22 @@ from mjsim.batch import (
 from mjsim.batch_store import sha256_text
 from mjsim.scenario import (
     COMPENSATION_MODES,
+    ESCAPE_MODES,
+    GUIDANCE_INPUTS,
+    Escape,
+    Flight,
+    Guidance,
+    Payload,
+    Safety,
     Scenario,
     ScenarioError,
+    Sim,
     load_scenario,
     scenario_to_toml,
 )
 
 MAX_RUNS = 10_000
-"""Largest grid a --payload-mass SPEC may expand to (guards typos like 0:100:1e-6)."""
+"""Largest grid a sweep may expand to (guards typos like 0:100:1e-6)."""
 RANGE_TOLERANCE = 1e-9
 """A range includes ``stop`` when it lies within this fraction of a step of a grid point."""
 EXIT_OK, EXIT_RUNS_FAILED, EXIT_INPUT = 0, 1, 2
@@ -58,26 +78,42 @@ EXIT_OK, EXIT_RUNS_FAILED, EXIT_INPUT = 0, 1, 2
 SweepInputError = BatchInputError
 """A bad sweep option or output directory (one error type for every batch command)."""
 
+SECTIONS: dict[str, type] = {"guidance": Guidance, "safety": Safety, "payload": Payload,
+                             "flight": Flight, "sim": Sim, "escape": Escape}
+"""The scenario tables whose scalar keys a sweep can set."""
+
+ENUMERATIONS: dict[str, tuple[str, ...]] = {
+    "flight.compensation": tuple(COMPENSATION_MODES),
+    "safety.guidance_input": tuple(GUIDANCE_INPUTS),
+    "escape.mode": tuple(ESCAPE_MODES),
+}
+"""String keys and their values, in the order tables list them."""
+
+
+@dataclass(frozen=True)
+class SweepAxis:
+    """One swept key.
+
+    Attributes:
+        key: dotted scenario key, e.g. ``payload.mass``.
+        values: its values in grid order: floats, or strings for a string key.
+    """
+
+    key: str
+    values: tuple[float | str, ...]
+
 
 # ---------------------------------------------------------------- the grid
 
 
-def _number(text: str, spec: str) -> float:
+def _number(text: str, spec: str, option: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise SweepInputError(f"--payload-mass: {text.strip()!r} is not a number "
+        raise SweepInputError(f"{option}: {text.strip()!r} is not a number "
                               f"(in {spec!r})") from None
     if not math.isfinite(value):
-        raise SweepInputError(f"--payload-mass: {text.strip()!r} is not a finite number "
-                              f"(in {spec!r})")
-    return value
-
-
-def _mass(text: str, spec: str) -> float:
-    value = _number(text, spec)
-    if value < 0:
-        raise SweepInputError(f"--payload-mass: mass must be >= 0 kg, got {text.strip()!r} "
+        raise SweepInputError(f"{option}: {text.strip()!r} is not a finite number "
                               f"(in {spec!r})")
     return value
 
@@ -87,111 +123,174 @@ def _normalized(value: float) -> float:
     return float(f"{value:.12g}")
 
 
-def parse_mass_spec(spec: str) -> tuple[float, ...]:
-    """``--payload-mass`` SPEC -> sorted, distinct masses [kg].
+def parse_number_spec(spec: str, option: str,
+                      check: Callable[[float, str], None] | None = None) -> tuple[float, ...]:
+    """A numeric SPEC -> sorted, distinct values.
 
-    SPEC is a comma-separated list whose items are masses (``0,0.5,1``) or
-    ranges ``start:stop:step``; a range includes ``stop`` when a step lands on it
-    within :data:`RANGE_TOLERANCE` of a step.
+    SPEC is a comma-separated list whose items are numbers (``0,0.5,1``) or
+    ranges ``start:stop:step``; a range includes ``stop`` when a step lands on
+    it within :data:`RANGE_TOLERANCE` of a step. ``check(value, text)`` may
+    refuse a value (raising :class:`SweepInputError`).
 
     Raises:
-        SweepInputError: empty SPEC or item, text that is not a finite number,
-            a negative mass, step <= 0, start > stop, or more than
-            :data:`MAX_RUNS` masses.
+        SweepInputError: named after ``option``: empty SPEC or item, text that
+            is not a finite number, step <= 0, start > stop, or more than
+            :data:`MAX_RUNS` values.
     """
     if not spec.strip():
-        raise SweepInputError(f"--payload-mass: empty value {spec!r}")
-    masses: list[float] = []
+        raise SweepInputError(f"{option}: empty value {spec!r}")
+
+    def number(text: str) -> float:
+        value = _number(text, spec, option)
+        if check is not None:
+            check(value, text)
+        return value
+
+    values: list[float] = []
     for item in spec.split(","):
         if not item.strip():
-            raise SweepInputError(f"--payload-mass: empty item in {spec!r}")
+            raise SweepInputError(f"{option}: empty item in {spec!r}")
         if ":" not in item:
-            masses.append(_mass(item, spec))
+            values.append(number(item))
             continue
         parts = item.split(":")
         if len(parts) != 3:
-            raise SweepInputError(f"--payload-mass: range {item.strip()!r} must be "
+            raise SweepInputError(f"{option}: range {item.strip()!r} must be "
                                   f"start:stop:step (in {spec!r})")
-        start, stop = _mass(parts[0], spec), _mass(parts[1], spec)
-        step = _number(parts[2], spec)
+        start, stop = number(parts[0]), number(parts[1])
+        step = _number(parts[2], spec, option)
         if step <= 0:
-            raise SweepInputError(f"--payload-mass: step must be > 0, got {parts[2].strip()!r} "
+            raise SweepInputError(f"{option}: step must be > 0, got {parts[2].strip()!r} "
                                   f"(in {spec!r})")
         if start > stop:
-            raise SweepInputError(f"--payload-mass: start {parts[0].strip()!r} is greater than "
+            raise SweepInputError(f"{option}: start {parts[0].strip()!r} is greater than "
                                   f"stop {parts[1].strip()!r} (in {spec!r})")
         count = math.floor((stop - start) / step + RANGE_TOLERANCE) + 1
-        if count + len(masses) > MAX_RUNS:
-            raise SweepInputError(f"--payload-mass: {item.strip()!r} gives {count} masses, "
+        if count + len(values) > MAX_RUNS:
+            raise SweepInputError(f"{option}: {item.strip()!r} gives {count} values, "
                                   f"more than {MAX_RUNS} (in {spec!r})")
-        masses.extend(min(start + i * step, stop) for i in range(count))
-    distinct = sorted({_normalized(m) for m in masses})
+        values.extend(min(start + i * step, stop) for i in range(count))
+    distinct = sorted({_normalized(v) for v in values})
     if len(distinct) > MAX_RUNS:
-        raise SweepInputError(f"--payload-mass: {len(distinct)} masses, more than {MAX_RUNS} "
+        raise SweepInputError(f"{option}: {len(distinct)} values, more than {MAX_RUNS} "
                               f"(in {spec!r})")
     return tuple(distinct)
 
 
+def parse_mass_spec(spec: str) -> tuple[float, ...]:
+    """``--payload-mass`` SPEC -> sorted, distinct masses [kg] (>= 0)."""
+
+    def non_negative(value: float, text: str) -> None:
+        if value < 0:
+            raise SweepInputError(f"--payload-mass: mass must be >= 0 kg, got "
+                                  f"{text.strip()!r} (in {spec!r})")
+
+    return parse_number_spec(spec, "--payload-mass", non_negative)
+
+
+def parse_strings(text: str, option: str, allowed: Sequence[str] | None) -> tuple[str, ...]:
+    """A comma-separated list of words -> distinct words in the order given."""
+    words: list[str] = []
+    for item in text.split(","):
+        word = item.strip()
+        if not word or (allowed is not None and word not in allowed):
+            valid = f" (valid: {', '.join(allowed)})" if allowed is not None else ""
+            raise SweepInputError(f"{option}: unknown value {word!r} in {text!r}{valid}")
+        if word not in words:
+            words.append(word)
+    return tuple(words)
+
+
 def parse_modes(text: str) -> tuple[str, ...]:
     """``--compensation`` list -> distinct modes in the order given."""
-    modes: list[str] = []
-    for item in text.split(","):
-        mode = item.strip()
-        if mode not in COMPENSATION_MODES:
-            raise SweepInputError(f"--compensation: unknown mode {mode!r} in {text!r} "
-                                  f"(valid: {', '.join(COMPENSATION_MODES)})")
-        if mode not in modes:
-            modes.append(mode)
-    return tuple(modes)
+    return parse_strings(text, "--compensation", COMPENSATION_MODES)
 
 
-def run_id(payload_mass_kg: float, compensation: str) -> str:
-    """Folder name of a grid point, e.g. ``m0.5-feedforward``."""
-    return f"m{_normalized(payload_mass_kg):.12g}-{compensation}"
+def _field(key: str) -> Any:
+    section, _, name = key.partition(".")
+    cls = SECTIONS.get(section)
+    match = [f for f in fields(cls) if f.name == name] if cls is not None and name else []
+    if not match:
+        keys = ", ".join(f"[{s}]" for s in SECTIONS)
+        raise SweepInputError(f"--set: unknown key {key!r} (a scalar key of {keys}, "
+                              "e.g. payload.mass)")
+    return match[0]
 
 
-def grid_point(payload_mass_kg: float, compensation: str) -> RunSpec:
-    """The run spec of one grid point; its columns are mass [kg] and compensation."""
-    mass = _normalized(payload_mass_kg)
-    return RunSpec(run_id(mass, compensation),
-                   {"payload_mass_kg": mass, "compensation": compensation})
+def parse_set(text: str) -> SweepAxis:
+    """``--set KEY=SPEC`` -> the axis. A string key (e.g. ``flight.compensation``)
+    takes a list of its values; a numeric one a list or a range."""
+    key, sep, spec = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise SweepInputError(f"--set: expected KEY=SPEC, got {text!r}")
+    field = _field(key)
+    if field.type in ("str", str):
+        return SweepAxis(key, parse_strings(spec, f"--set {key}", ENUMERATIONS.get(key)))
+    return SweepAxis(key, parse_number_spec(spec, f"--set {key}"))
 
 
-def spec_mass(spec: RunSpec) -> float:
-    """Requested payload mass of a grid point [kg]."""
-    return float(spec.columns["payload_mass_kg"])
+def mass_axes(masses: Sequence[float], modes: Sequence[str] | None = None) -> list[SweepAxis]:
+    """The axes of ``--payload-mass`` (and ``--compensation``, when given)."""
+    axes = [SweepAxis("payload.mass", tuple(_normalized(m) for m in masses))]
+    if modes is not None:
+        axes.append(SweepAxis("flight.compensation", parse_modes(",".join(modes))))
+    return axes
 
 
-def spec_compensation(spec: RunSpec) -> str:
-    """Compensation mode of a grid point."""
-    return str(spec.columns["compensation"])
+def _text(value: Any) -> str:
+    return f"{value:.12g}" if isinstance(value, float) else str(value)
 
 
-def make_grid(masses: Sequence[float], modes: Sequence[str]) -> tuple[RunSpec, ...]:
-    """The cartesian product masses x modes, in table order."""
-    for m in masses:
-        if not (math.isfinite(m) and m >= 0):
-            raise SweepInputError(f"--payload-mass: mass must be a finite number >= 0 kg, "
-                                  f"got {m!r}")
-    modes = parse_modes(",".join(modes))
-    if not masses:
-        raise SweepInputError("--payload-mass: no masses given")
-    specs = {s.run_id: s for s in (grid_point(m, c) for m in masses for c in modes)}
-    return tuple(sorted(specs.values(), key=table_order))
+def run_id(point: dict[str, Any]) -> str:
+    """Folder name of a grid point, e.g. ``payload.mass=0.5,flight.compensation=none``."""
+    return ",".join(f"{key}={_text(value)}" for key, value in point.items())
 
 
-def table_order(spec: RunSpec) -> tuple[float, int, str]:
-    """Mass, then compensation in :data:`COMPENSATION_MODES` order."""
-    mode = spec_compensation(spec)
-    rank = COMPENSATION_MODES.index(mode) if mode in COMPENSATION_MODES else len(COMPENSATION_MODES)
-    return (spec_mass(spec), rank, mode)
+def grid_point(point: dict[str, Any]) -> RunSpec:
+    """The run spec of one grid point; its columns are the swept keys."""
+    return RunSpec(run_id(point), dict(point))
+
+
+def make_grid(axes: Sequence[SweepAxis]) -> tuple[RunSpec, ...]:
+    """The cartesian product of the axes, in table order."""
+    if not axes:
+        raise SweepInputError("--set: nothing to sweep (give --set KEY=SPEC or --payload-mass)")
+    keys = [a.key for a in axes]
+    repeated = next((k for k in keys if keys.count(k) > 1), None)
+    if repeated is not None:
+        raise SweepInputError(f"--set: {repeated} is swept twice")
+    count = math.prod(len(a.values) for a in axes)
+    if count > MAX_RUNS:
+        raise SweepInputError(f"--set: the grid has {count} runs, more than {MAX_RUNS}")
+    specs = [grid_point(dict(zip(keys, values)))
+             for values in itertools.product(*(a.values for a in axes))]
+    return tuple(sorted(specs, key=table_order))
+
+
+def _rank(key: str, value: Any) -> tuple[int, float, str]:
+    if isinstance(value, str):
+        known = ENUMERATIONS.get(key, ())
+        return (1, float(known.index(value)) if value in known else math.inf, value)
+    return (0, float(value), "")
+
+
+def table_order(spec: RunSpec) -> tuple[tuple[int, float, str], ...]:
+    """The swept keys' values in column order: numbers ascending, words in the
+    order their key lists them (:data:`ENUMERATIONS`), others alphabetically."""
+    return tuple(_rank(k, v) for k, v in spec.columns.items())
 
 
 def _grid_summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """The manifest's ``grid``: every mass and mode its runs cover."""
-    return {"grid": {"payload_mass_kg": sorted({float(r["payload_mass_kg"]) for r in runs}),
-                     "compensation": [c for c in COMPENSATION_MODES
-                                      if any(r["compensation"] == c for r in runs)]}}
+    """The manifest's ``grid``: every value of every swept key its runs cover."""
+    grid: dict[str, list[Any]] = {}
+    for record in runs:
+        for key, value in record.items():
+            if key != "run_id":
+                grid.setdefault(key, [])
+                if value not in grid[key]:
+                    grid[key].append(value)
+    return {"grid": {k: sorted(v, key=lambda x, k=k: _rank(k, x)) for k, v in grid.items()}}
 
 
 # ---------------------------------------------------------------- one run
@@ -212,21 +311,28 @@ def simulate(scenario: Scenario) -> dict[str, Any]:
     return fly_with_twin(scenario, PhysicsOptions(record_state=False))[2]
 
 
+def simulate_run(scenario: Scenario) -> RunOutput:
+    """Worker function: :func:`simulate`, with the scenario as flown
+    (``scenario.toml``, every swept key at its grid value) kept in the run's folder."""
+    return RunOutput(simulate(scenario), {"scenario.toml": scenario_to_toml(scenario).encode()})
+
+
 # ---------------------------------------------------------------- the sweep
 
 
-def run_sweep(scenario: Scenario, out: Path, masses: Sequence[float],
-              modes: Sequence[str] = COMPENSATION_MODES, *, duration: float | None = None,
+def run_sweep(scenario: Scenario, out: Path, axes: Sequence[SweepAxis], *,
+              duration: float | None = None,
               workers: int | None = None, scheduler: str | None = None, force: bool = False,
               progress: bool = True, report: bool = True,
               echo: Callable[[str], None] | None = print) -> BatchResult:
-    """Fly every (mass, mode) of the grid not yet committed in ``out``.
+    """Fly every grid point not yet committed in ``out``.
 
     Args:
         scenario: Validated base scenario.
         out: Output folder (created).
-        masses: Payload masses [kg], >= 0.
-        modes: Compensation modes of the flight controller.
+        axes: The swept keys (:func:`parse_set`, :func:`mass_axes`); every
+            grid point is validated (``Scenario.with_overrides``) before any
+            run starts.
         duration: Simulated time per run [s]; None keeps the scenario's.
         workers: Local worker processes (1: serial in this process);
             default ``os.cpu_count()``. Ignored with ``scheduler``.
@@ -240,19 +346,20 @@ def run_sweep(scenario: Scenario, out: Path, masses: Sequence[float],
     Raises:
         SweepInputError: bad grid, unwritable or foreign folder, unreachable
             scheduler.
+        ScenarioError: a grid point the scenario validation refuses (the
+            message names the key).
     """
     say = echo or (lambda _message: None)
     check_duration(duration)
     if duration is not None:
         scenario = scenario.with_overrides(**{"sim.duration": float(duration)})
     workers = resolve_workers(workers)
-    grid = make_grid(masses, modes)
+    grid = make_grid(axes)
     tasks = []
     for spec in grid:
-        run_scenario = scenario.with_overrides(**{"payload.mass": spec_mass(spec),
-                                                  "flight.compensation": spec_compensation(spec)})
+        run_scenario = scenario.with_overrides(**spec.columns)
         spec = RunSpec(spec.run_id, spec.columns, sha256_text(scenario_to_toml(run_scenario)))
-        tasks.append(RunTask(spec, simulate, (run_scenario,)))
+        tasks.append(RunTask(spec, simulate_run, (run_scenario,)))
     folder = BatchFolder(prepare_folder(out), "sweep", table_order)
 
     def write_report(outcomes: tuple[RunOutcome, ...], version: dict[str, str]) -> None:
@@ -277,13 +384,11 @@ def run_sweep(scenario: Scenario, out: Path, masses: Sequence[float],
     say(f"wrote {folder.out}/results.csv ({len(outcomes)} runs, {bad} failed)"
         + (", report.png, summary.md" if report and outcomes else ""))
     if outcomes:
-        from mjsim.sweep_report import largest_safe_mass
+        from mjsim.sweep_report import safe_values
 
-        best = {c: largest_safe_mass([o for o in outcomes if spec_compensation(o.spec) == c])
-                for c in dict.fromkeys(spec_compensation(o.spec) for o in outcomes)}
-        say("largest safe payload mass: " + "; ".join(
-            f"{'none' if m is None else f'{m:g} kg'} (compensation {c})"
-            for c, m in best.items()))
+        for key, (safe, unsafe) in safe_values(outcomes).items():
+            say(f"{key}: safe in every run at {', '.join(map(_text, safe)) or 'no value'}"
+                + (f"; not at {', '.join(map(_text, unsafe))}" if unsafe else ""))
     return result
 
 
@@ -294,25 +399,34 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``mjsim sweep``; sets ``func=sweep_command``."""
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario TOML (default: the paper's Section IV)")
-    parser.add_argument("--payload-mass", required=True, metavar="SPEC",
-                        help="payload masses [kg]: a list 0,0.5,1 or a range start:stop:step "
-                             "(stop included when a step lands on it)")
-    parser.add_argument("--compensation", default=",".join(COMPENSATION_MODES), metavar="MODES",
-                        help="comma-separated compensation modes "
-                             f"(default: {','.join(COMPENSATION_MODES)})")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=SPEC",
+                        help="sweep a scalar scenario key (dotted, e.g. flight.velocity_gain) "
+                             "over a list a,b,c or a range start:stop:step (stop included "
+                             "when a step lands on it); repeat for a grid product")
+    parser.add_argument("--payload-mass", metavar="SPEC",
+                        help="payload masses [kg]: --set payload.mass=SPEC")
+    parser.add_argument("--compensation", metavar="MODES",
+                        help="comma-separated compensation modes ("
+                             f"{','.join(COMPENSATION_MODES)}): --set flight.compensation=MODES")
     add_batch_arguments(parser, "sweep")
     parser.set_defaults(func=sweep_command)
 
 
 def sweep_command(args: argparse.Namespace) -> int:
     """``mjsim sweep``. Exit status: 0 all runs ok (safe or not), 1 some runs
-    failed or the sweep was cut short, 2 bad input (message on stderr)."""
+    failed or the sweep was cut short, 2 bad input, including a grid point the
+    scenario validation refuses (one line on stderr, before any run)."""
     try:
-        masses = parse_mass_spec(args.payload_mass)
-        modes = parse_modes(args.compensation)
+        axes = []
+        if args.payload_mass is not None:
+            axes.append(SweepAxis("payload.mass", parse_mass_spec(args.payload_mass)))
+        if args.compensation is not None:
+            axes.append(SweepAxis("flight.compensation", parse_modes(args.compensation)))
+        axes += [parse_set(text) for text in args.set]
+        make_grid(axes)  # the grid's own errors before the scenario is read
         duration, workers = batch_options(args)
         scenario = load_scenario(args.scenario)
-        result = run_sweep(scenario, Path(args.out), masses, modes, duration=duration,
+        result = run_sweep(scenario, Path(args.out), axes, duration=duration,
                            workers=workers, scheduler=args.scheduler, force=args.force)
     except ScenarioError as err:  # SweepInputError included
         print(f"error: {err}", file=sys.stderr)
@@ -353,7 +467,7 @@ def bench_workers(scenario: Scenario, runs: int = 8, duration: float = 10.0,
         for n in (1, workers):
             with tempfile.TemporaryDirectory(prefix="mjsim-bench-sweep-") as folder:
                 start = time.perf_counter()
-                result = run_sweep(scenario, Path(folder), masses, ("feedforward",),
+                result = run_sweep(scenario, Path(folder), mass_axes(masses, ("feedforward",)),
                                    duration=duration, workers=n, progress=False, report=False,
                                    echo=None)
                 best[n] = min(best[n], time.perf_counter() - start)

@@ -1,7 +1,8 @@
-"""``report.png`` and ``summary.md`` of a payload sweep (see :mod:`mjsim.sweep`).
+"""``report.png`` and ``summary.md`` of a sweep (see :mod:`mjsim.sweep`).
 
-Reads outcomes of :mod:`mjsim.batch` whose spec columns are ``payload_mass_kg``
-and ``compensation``.
+Reads outcomes of :mod:`mjsim.batch` whose spec columns are the swept
+scenario keys (dotted, e.g. ``payload.mass``), in grid order. The first key
+is the plots' x axis; each combination of the other keys is one line.
 """
 
 from __future__ import annotations
@@ -19,9 +20,9 @@ if TYPE_CHECKING:
     from mjsim.batch_store import RunOutcome
 
 DPI = 110
-TABLE_HEADER = ("| mass [kg] | status | safe | min clearance [m] | collisions "
-                "| edge drift max [m] | tracking rms [m/s] | standoff error [m] "
-                "| rotor saturation [%] | altitude error max [m] |")
+METRIC_HEADER = ("status | safe | min clearance [m] | collisions | edge drift max [m] "
+                 "| tracking rms [m/s] | standoff error [m] | rotor saturation [%] "
+                 "| altitude error max [m] |")
 
 
 def run_is_safe(outcome: RunOutcome) -> bool:
@@ -30,12 +31,16 @@ def run_is_safe(outcome: RunOutcome) -> bool:
     return outcome.status == "ok" and outcome.metrics is not None and is_safe(outcome.metrics)
 
 
-def _mass(outcome: RunOutcome) -> float:
-    return float(outcome.spec.columns["payload_mass_kg"])
+def swept_keys(outcomes: Sequence[RunOutcome]) -> list[str]:
+    """The swept keys, in column order (the first is the x axis)."""
+    keys: list[str] = []
+    for o in outcomes:
+        keys += [k for k in o.spec.columns if k not in keys]
+    return keys
 
 
-def _mode(outcome: RunOutcome) -> str:
-    return str(outcome.spec.columns["compensation"])
+def _text(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, (int, float)) else str(value)
 
 
 def _min_clearance(m: dict[str, Any]) -> float:
@@ -60,42 +65,58 @@ PANELS: tuple[tuple[str, str, Callable[[dict[str, Any]], float]], ...] = (
 )
 
 
-def _by_mode(outcomes: Sequence[RunOutcome]) -> dict[str, list[RunOutcome]]:
-    modes: dict[str, list[RunOutcome]] = {}
-    for o in sorted(outcomes, key=_mass):
-        modes.setdefault(_mode(o), []).append(o)
-    return modes
+def groups(outcomes: Sequence[RunOutcome]) -> dict[str, list[RunOutcome]]:
+    """Runs by the values of every swept key but the first ("" when only one
+    key is swept), each list in the grid's order of the first key."""
+    keys = swept_keys(outcomes)
+    out: dict[str, list[RunOutcome]] = {}
+    for o in outcomes:  # outcomes come in table order
+        label = ", ".join(f"{k} = {_text(o.spec.columns.get(k))}" for k in keys[1:])
+        out.setdefault(label, []).append(o)
+    return out
+
+
+def _x_positions(outcomes: Sequence[RunOutcome], key: str) -> tuple[dict[Any, float], bool]:
+    """x of each value of ``key``: the number itself, or the value's index for words."""
+    values = list(dict.fromkeys(o.spec.columns.get(key) for o in outcomes))
+    if all(isinstance(v, (int, float)) for v in values):
+        return {v: float(v) for v in values}, True
+    return {v: float(i) for i, v in enumerate(values)}, False
 
 
 def write_report(outcomes: Sequence[RunOutcome], path: Path, title: str) -> Path:
-    """Metrics vs requested payload mass, one line per compensation mode.
+    """Metrics against the first swept key, one line per combination of the others.
 
     Unsafe or unstable runs are ringed in red; failed runs have no point.
     """
     from matplotlib.figure import Figure  # no pyplot: no global figure state
 
+    keys = swept_keys(outcomes)
+    first = keys[0]
+    xs, numeric = _x_positions(outcomes, first)
     fig = Figure(figsize=(13, 7.5))
     axes = fig.subplots(2, 3).ravel()
-    modes = _by_mode(outcomes)
     for ax, (name, unit, value) in zip(axes, PANELS):
-        for mode, runs in modes.items():
+        for label, runs in groups(outcomes).items():
             ok = [o for o in runs if o.status == "ok" and o.metrics is not None]
-            x = [_mass(o) for o in ok]
+            x = [xs[o.spec.columns[first]] for o in ok]
             y = [float(value(o.metrics)) for o in ok]  # type: ignore[arg-type]
-            ax.plot(x, y, "o-", ms=4, label=f"compensation = {mode}")
+            ax.plot(x, y, "o-", ms=4, label=label or first)
             bad = [(xi, yi) for xi, yi, o in zip(x, y, ok) if not run_is_safe(o)]
             if bad:
                 ax.plot(*zip(*bad), "o", ms=9, mfc="none", mec="red", mew=1.5)
         if name == "min obstacle clearance":
             ax.axhline(0.0, color="k", lw=1.0, ls="--")
+        if not numeric:
+            ax.set_xticks(list(xs.values()), [str(v) for v in xs])
         ax.set_title(name, fontsize=10)
-        ax.set_xlabel("payload mass [kg]")
+        ax.set_xlabel(first)
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
     axes[0].plot([], [], "o", ms=9, mfc="none", mec="red", mew=1.5, label="unsafe / unstable")
     axes[0].legend(fontsize=8)
     failed = sum(o.status != "ok" for o in outcomes)
-    fig.suptitle(f"payload sweep '{title}': {len(outcomes)} runs"
+    fig.suptitle(f"sweep '{title}' over {', '.join(keys)}: {len(outcomes)} runs"
                  + (f", {failed} failed (not plotted)" if failed else ""))
     fig.tight_layout()
     buffer = io.BytesIO()
@@ -104,10 +125,22 @@ def write_report(outcomes: Sequence[RunOutcome], path: Path, title: str) -> Path
     return path
 
 
-def largest_safe_mass(runs: Sequence[RunOutcome]) -> float | None:
-    """Largest requested payload mass [kg] among the safe runs, or None."""
-    safe = [_mass(o) for o in runs if run_is_safe(o)]
-    return max(safe) if safe else None
+def largest_safe_value(runs: Sequence[RunOutcome], key: str) -> Any | None:
+    """The last value of ``key`` in grid order among the safe runs, or None."""
+    safe = [o.spec.columns[key] for o in runs if run_is_safe(o)]
+    return safe[-1] if safe else None
+
+
+def safe_values(outcomes: Sequence[RunOutcome]) -> dict[str, tuple[list[Any], list[Any]]]:
+    """Per swept key: (values at which every run is safe, values at which some
+    run is not), each in grid order."""
+    out: dict[str, tuple[list[Any], list[Any]]] = {}
+    for key in swept_keys(outcomes):
+        values = list(dict.fromkeys(o.spec.columns.get(key) for o in outcomes))
+        safe = [v for v in values
+                if all(run_is_safe(o) for o in outcomes if o.spec.columns.get(key) == v)]
+        out[key] = (safe, [v for v in values if v not in safe])
+    return out
 
 
 def _cell(value: float | None, fmt: str) -> str:
@@ -118,7 +151,10 @@ def _cell(value: float | None, fmt: str) -> str:
 
 def summary_text(outcomes: Sequence[RunOutcome], title: str, duration_s: float,
                  code: dict[str, str]) -> str:
-    """Markdown: per mode the largest safe mass and a table of the runs."""
+    """Markdown: the safe values per key; per combination of the other keys,
+    the largest safe value of the first and a table of the runs."""
+    keys = swept_keys(outcomes)
+    first = keys[0]
     failed = sum(o.status != "ok" for o in outcomes)
     header = (f"{len(outcomes)} runs ({failed} failed), {duration_s:g} s simulated each; "
               f"mjsim {code.get('mjsim_version')}, source {code.get('source_sha256', '')[:12]}, "
@@ -126,29 +162,39 @@ def summary_text(outcomes: Sequence[RunOutcome], title: str, duration_s: float,
     rule = ("Safe: the run finished, stayed stable, had zero collisions, every "
             "obstacle clearance > 0, and every hardpoint stayed within "
             f"{ALTITUDE_LOSS_M:g} m of its altitude (it carried the payload).")
-    lines = [f"# Payload sweep: {title}", "", header, "", rule, ""]
-    for mode, runs in _by_mode(outcomes).items():
-        best = largest_safe_mass(runs)
-        lines += [f"## compensation = {mode}", ""]
+    lines = [f"# Sweep: {title}", "", header, "", rule, "", "## Safe range per key", ""]
+    for key, (safe, unsafe) in safe_values(outcomes).items():
+        lines.append(f"- `{key}`: every run safe at {', '.join(map(_text, safe)) or 'no value'}"
+                     + (f"; not at {', '.join(map(_text, unsafe))}" if unsafe else ""))
+    lines.append("")
+    columns = " | ".join(keys)
+    align = "|" + "---:|" * len(keys) + "---|---|" + "---:|" * 7
+    for label, runs in groups(outcomes).items():
+        best = largest_safe_value(runs, first)
+        lines += [f"## {label}" if label else f"## {first}", ""]
         if best is None:
-            lines.append("Largest safe payload mass: **none** (no run was safe).")
+            lines.append(f"Largest safe {first}: **none** (no run was safe).")
         else:
-            lines.append(f"Largest safe payload mass: **{best:g} kg**.")
-            below = [_mass(o) for o in runs
-                     if _mass(o) < best and not run_is_safe(o)]
+            lines.append(f"Largest safe {first}: **{_text(best)}**.")
+            order = [o.spec.columns[first] for o in runs]
+            below = [v for o, v in zip(runs, order)
+                     if order.index(v) < order.index(best) and not run_is_safe(o)]
             if below:
-                lines.append("Not monotone: unsafe or failed below it at "
-                             + ", ".join(f"{m:g}" for m in below) + " kg.")
-        lines += ["", TABLE_HEADER, "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+                lines.append("Not monotone: unsafe or failed before it at "
+                             + ", ".join(map(_text, below)) + ".")
+        lines += ["", f"| {columns} | {METRIC_HEADER}", align]
         for o in runs:
             m = o.metrics
+            values = [_text(o.spec.columns.get(k)) for k in keys]
             if o.status != "ok" or m is None:
                 error = str(o.error).replace("|", "\\|")
-                lines.append(f"| {_mass(o):g} | failed: {error} | no | | | | | | | |")
+                lines.append("| " + " | ".join(values) + f" | failed: {error} | no |"
+                             + " |" * 7)
                 continue
             status = "unstable" if m.get("unstable") else "ok"
-            cells = [f"{_mass(o):g}", status, "yes" if run_is_safe(o) else "no",
-                     _cell(_min_clearance(m), "+.3f"), _cell(_key("collisions")(m), ".0f")]
+            cells = values + [status, "yes" if run_is_safe(o) else "no",
+                              _cell(_min_clearance(m), "+.3f"),
+                              _cell(_key("collisions")(m), ".0f")]
             cells += [_cell(_key(name, scale)(m), fmt) for name, scale, fmt in (
                 ("edge_length_drift_max_m", 1.0, ".2e"), ("tracking_error_rms_mps", 1.0, ".3f"),
                 ("final_standoff_error_m", 1.0, ".3f"),

@@ -21,8 +21,8 @@ from mjsim.batch_store import read_results_csv
 from mjsim.jobs import fly_job
 from mjsim.physics import PhysicsOptions
 from mjsim.scenario import Scenario
-from mjsim.sweep import SweepInputError, parse_mass_spec, run_sweep
-from mjsim.sweep_report import largest_safe_mass, summary_text
+from mjsim.sweep import SweepInputError, mass_axes, parse_mass_spec, run_sweep
+from mjsim.sweep_report import largest_safe_value, summary_text
 
 DURATION = 0.3
 SESSION_CODE = batch.code_version()
@@ -45,7 +45,12 @@ def _sweep(scenario: Scenario, out: Path, masses, modes=("none", "feedforward"),
     kw.setdefault("duration", DURATION)
     kw.setdefault("workers", 1)
     kw.setdefault("report", False)
-    return run_sweep(scenario, out, masses, modes, progress=False, echo=None, **kw)
+    return run_sweep(scenario, out, mass_axes(masses, modes), progress=False, echo=None, **kw)
+
+
+def rid(mass: float, mode: str) -> str:
+    """Run id of a mass x compensation grid point."""
+    return f"payload.mass={mass:g},flight.compensation={mode}"
 
 
 def _without_wall_time(rows: list[dict[str, str]]) -> list[dict[str, str]]:
@@ -136,7 +141,7 @@ def test_killed_sweep_resumes_with_one_row_per_run(tmp_path: Path) -> None:
     assert resume.returncode == 0, resume.stderr
     assert f"sweep: {total} runs, {len(done)} already done" in resume.stdout
     rows = read_results_csv(out / "results.csv")
-    assert [r["run_id"] for r in rows] == [f"m{m:g}-feedforward" for m in (0, .25, .5, .75, 1)]
+    assert [r["run_id"] for r in rows] == [rid(m, "feedforward") for m in (0, .25, .5, .75, 1)]
     assert all(r["status"] == "ok" for r in rows)
     assert {i: (out / "runs" / i / "run.json").stat().st_mtime_ns for i in done} == stamps
     assert not list(out.rglob("*.tmp"))
@@ -152,18 +157,18 @@ from pathlib import Path
 import distributed
 
 from mjsim.scenario import load_scenario
-from mjsim.sweep import run_sweep
+from mjsim.sweep import mass_axes, run_sweep
 
 out, duration = Path(sys.argv[1]), float(sys.argv[2])
-scenario, masses, modes = load_scenario(), (0.0, 1.0), ("none", "feedforward")
+scenario, axes = load_scenario(), mass_axes((0.0, 1.0), ("none", "feedforward"))
 common = {"duration": duration, "progress": False, "echo": None}
 for name, workers in (("serial", 1), ("pool", 2)):
-    result = run_sweep(scenario, out / name, masses, modes, workers=workers,
+    result = run_sweep(scenario, out / name, axes, workers=workers,
                        report=name == "serial", **common)
     print(name, result.executed, result.failed)
 with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                               dashboard_address=None) as cluster:
-    result = run_sweep(scenario, out / "dask", masses, modes,
+    result = run_sweep(scenario, out / "dask", axes,
                        scheduler=cluster.scheduler_address, report=False, **common)
     print("dask", result.executed, result.failed)
 """
@@ -183,13 +188,14 @@ def test_serial_pool_and_dask_give_identical_tables(tmp_path: Path) -> None:
     tables = [read_results_csv(tmp_path / name / "results.csv")
               for name in ("serial", "pool", "dask")]
     assert [r["run_id"] for r in tables[0]] == [
-        "m0-none", "m0-feedforward", "m1-none", "m1-feedforward"]
+        rid(0, "none"), rid(0, "feedforward"), rid(1, "none"), rid(1, "feedforward")]
+    assert tables[0][0]["payload.mass"] == "0.0" and tables[0][0]["flight.compensation"] == "none"
     assert "obstacle_clearance_min_m_3" in tables[0][0] and "wall_time_s" in tables[0][0]
     assert _without_wall_time(tables[1]) == _without_wall_time(tables[0])
     assert _without_wall_time(tables[2]) == _without_wall_time(tables[0])
     serial = tmp_path / "serial"
     assert (serial / "report.png").stat().st_size > 10_000
-    assert "Largest safe payload mass" in (serial / "summary.md").read_text()
+    assert "Largest safe payload.mass" in (serial / "summary.md").read_text()
     pyarrow = pytest.importorskip("pyarrow.parquet")
     assert pyarrow.read_table(serial / "results.parquet").num_rows == 4
 
@@ -212,18 +218,19 @@ def test_failing_run_is_recorded_and_retried(paper: Scenario, tmp_path: Path,
     assert (result.executed, result.failed) == (3, 1)
     rows = {r["run_id"]: r for r in read_results_csv(out / "results.csv")}
     assert len(rows) == 3
-    assert rows["m0.5-feedforward"]["status"] == "failed"
-    assert rows["m0.5-feedforward"]["error"] == "RuntimeError: injected failure second line"
-    assert rows["m0.5-feedforward"]["edge_length_drift_max_m"] == ""
-    assert rows["m1-feedforward"]["status"] == "ok"
-    error = json.loads((out / "runs" / "m0.5-feedforward" / "error.json").read_text())
+    half = rid(0.5, "feedforward")
+    assert rows[half]["status"] == "failed"
+    assert rows[half]["error"] == "RuntimeError: injected failure second line"
+    assert rows[half]["edge_length_drift_max_m"] == ""
+    assert rows[rid(1, "feedforward")]["status"] == "ok"
+    error = json.loads((out / "runs" / half / "error.json").read_text())
     assert "injected failure" in error["traceback"]
 
     monkeypatch.setattr(sweep, "simulate", real)  # failed runs are retried, ok runs kept
     again = _sweep(paper, out, (0.0, 0.5, 1.0), ("feedforward",))
     assert (again.executed, again.skipped, again.failed) == (1, 2, 0)
     assert [r["status"] for r in read_results_csv(out / "results.csv")] == ["ok"] * 3
-    assert not (out / "runs" / "m0.5-feedforward" / "error.json").exists()
+    assert not (out / "runs" / half / "error.json").exists()
 
 
 # ---------------------------------------------------------------- manifest
@@ -235,7 +242,7 @@ def test_other_scenario_or_code_is_refused_without_force(
     out = tmp_path / "sweep"
     _sweep(paper, out, (0.0,), ("none",))
     manifest = json.loads((out / "sweep.json").read_text())
-    assert manifest["grid"] == {"payload_mass_kg": [0.0], "compensation": ["none"]}
+    assert manifest["grid"] == {"payload.mass": [0.0], "flight.compensation": ["none"]}
     assert manifest["code"] == SESSION_CODE and len(SESSION_CODE["source_sha256"]) == 64
 
     with pytest.raises(SweepInputError, match=r"different scenario \(sim.duration: 0.3 -> 0.35\)"
@@ -267,7 +274,7 @@ def test_other_scenario_or_code_is_refused_without_force(
 
 def _outcome(mass: float, mode: str, collisions: int = 0, clearance: float = 1.0,
              unstable: bool = False, failed: bool = False) -> RunOutcome:
-    spec = sweep.grid_point(mass, mode)
+    spec = sweep.grid_point({"payload.mass": float(mass), "flight.compensation": mode})
     if failed:
         return RunOutcome(spec, "failed", error="RuntimeError: boom")
     metrics = {"obstacle_clearance_min_m": [clearance, 2.0], "collisions": collisions,
@@ -277,14 +284,84 @@ def _outcome(mass: float, mode: str, collisions: int = 0, clearance: float = 1.0
     return RunOutcome(spec, "ok", metrics=metrics)
 
 
-def test_largest_safe_mass() -> None:
+def test_largest_safe_value_and_safe_ranges() -> None:
     none = [_outcome(0, "none"), _outcome(1, "none"), _outcome(2, "none", collisions=1),
             _outcome(3, "none", clearance=-0.01)]
     ff = [_outcome(0, "feedforward", failed=True), _outcome(1, "feedforward"),
           _outcome(2, "feedforward", unstable=True)]
-    assert largest_safe_mass(none) == 1 and largest_safe_mass(ff) == 1
-    assert largest_safe_mass([_outcome(0, "none", clearance=0.0)]) is None
-    text = summary_text(none + ff, "t", 1.0, {"mjsim_version": "x", "source_sha256": "y"})
-    assert text.count("Largest safe payload mass: **1 kg**") == 2
-    assert "Not monotone: unsafe or failed below it at 0 kg" in text
-    assert "| 2 | unstable | no |" in text and "failed: RuntimeError: boom" in text
+    key = "payload.mass"
+    assert largest_safe_value(none, key) == 1 and largest_safe_value(ff, key) == 1
+    assert largest_safe_value([_outcome(0, "none", clearance=0.0)], key) is None
+    ordered = sorted(none + ff, key=lambda o: sweep.table_order(o.spec))
+    text = summary_text(ordered, "t", 1.0, {"mjsim_version": "x", "source_sha256": "y"})
+    assert text.count("Largest safe payload.mass: **1**") == 2
+    assert "## flight.compensation = none" in text
+    assert "Not monotone: unsafe or failed before it at 0." in text  # feedforward at 0 failed
+    assert "| 2 | feedforward | unstable | no |" in text and "failed: RuntimeError: boom" in text
+    # mass 1 is safe in both modes; 0 failed once, 2 and 3 are unsafe somewhere
+    assert "- `payload.mass`: every run safe at 1; not at 0, 2, 3" in text
+    assert "- `flight.compensation`: every run safe at no value; not at none, feedforward" in text
+
+
+# ---------------------------------------------------------------- --set KEY=SPEC
+
+
+def test_two_keys_two_values_make_exactly_four_runs_carrying_their_values(
+        paper: Scenario, tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    axes = [sweep.parse_set("flight.velocity_gain=8,12"), sweep.parse_set("payload.mass=0.5,1")]
+    result = run_sweep(paper, out, axes, duration=DURATION, workers=1, report=True,
+                       progress=False, echo=None)
+    assert (result.executed, result.failed) == (4, 0)
+    rows = read_results_csv(out / "results.csv")
+    assert [(float(r["flight.velocity_gain"]), float(r["payload.mass"])) for r in rows] == [
+        (8.0, 0.5), (8.0, 1.0), (12.0, 0.5), (12.0, 1.0)]
+    from mjsim.scenario import load_scenario
+
+    for row in rows:
+        flown = load_scenario(out / "runs" / row["run_id"] / "scenario.toml")
+        assert flown.flight.velocity_gain == float(row["flight.velocity_gain"])
+        assert flown.payload.mass == float(row["payload.mass"])
+        # every key not swept keeps the scenario's value
+        assert flown.flight.compensation == paper.flight.compensation
+        assert flown.guidance == paper.guidance
+        metrics = json.loads((out / "runs" / row["run_id"] / "metrics.json").read_text())
+        assert metrics["payload_mass_kg"] == pytest.approx(float(row["payload.mass"]))
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["grid"] == {"flight.velocity_gain": [8.0, 12.0], "payload.mass": [0.5, 1.0]}
+    text = (out / "summary.md").read_text()
+    assert "## payload.mass = 0.5" in text and "Largest safe flight.velocity_gain" in text
+    assert (out / "report.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("argv, first_line", [
+    (["--set", "flight.velocity_gian=1,2"], "error: --set: unknown key 'flight.velocity_gian'"),
+    (["--set", "payload.mass"], "error: --set: expected KEY=SPEC"),
+    (["--set", "flight.velocity_gain=0:4:0"], "error: --set flight.velocity_gain: step"),
+    (["--set", "flight.compensation=none,fast"],
+     "error: --set flight.compensation: unknown value 'fast'"),
+    # a value the scenario validation refuses, named by its key, before any run
+    (["--set", "flight.velocity_gain=4,0"], "error: flight.velocity_gain: must be positive"),
+    (["--set", "payload.mass=-1,1"], "error: payload.mass: must be >= 0"),
+    (["--set", "payload.mass=1", "--payload-mass", "2"],
+     "error: --set: payload.mass is swept twice"),
+    ([], "error: --set: nothing to sweep"),
+])
+def test_bad_set_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                       argv: list[str], first_line: str) -> None:
+    assert sweep.main(argv + ["--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(first_line) and err.count("\n") == 1, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_string_keys_and_table_order() -> None:
+    axis = sweep.parse_set("flight.compensation=feedforward,none")
+    assert axis == sweep.SweepAxis("flight.compensation", ("feedforward", "none"))
+    grid = sweep.make_grid([sweep.parse_set("guidance.control_rate=200,100"), axis])
+    # numbers ascending, words in COMPENSATION_MODES order (none first)
+    assert [s.run_id for s in grid] == [
+        "guidance.control_rate=100,flight.compensation=none",
+        "guidance.control_rate=100,flight.compensation=feedforward",
+        "guidance.control_rate=200,flight.compensation=none",
+        "guidance.control_rate=200,flight.compensation=feedforward"]
