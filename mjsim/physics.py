@@ -190,6 +190,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     g = scenario.guidance
     z_ref = np.full(4, scenario.formation.altitude + plant.params.hardpoint_offset)
     anchor = safety.anchor_bandwidth * period
+    lag = safety.lag_compensation if options.with_safety else 0.0
     tracking = safety.tracking_gain
     # Integral action on u - v (measured-state QP only; the reference
     # realization has position feedback instead).
@@ -263,7 +264,13 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             reference = project_edges(reference + u * period + anchor * (measured - reference), d,
                                       iterations=1)
         u_held = u
-        result = guide.solve(reference if use_reference else measured, data.time)
+        if use_reference:
+            qp_state = reference
+        elif lag:  # where the hardpoints will be when this command acts
+            qp_state = measured + lag * velocity[:, :2]
+        else:
+            qp_state = measured
+        result = guide.solve(qp_state, data.time)
         u = result.u
         goal[k] = guide.goal
         if use_reference:

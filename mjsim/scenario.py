@@ -200,6 +200,12 @@ class Safety:
         barrier_linear_gain: kappa of an extra linear term in the obstacle
             barriers, bound gamma h^3 + kappa h [1/s]: gives the barrier a
             non-zero slope at h = 0, so disturbances are pushed back.
+        lag_compensation: tau [s]; "measured" only: the QP is solved on the
+            hardpoints predicted tau ahead, p + tau v (v their measured
+            velocity), where a velocity loop with time constant tau puts
+            them by the time a new command acts. For a first-order loop
+            v_dot = (u - v) / tau that point moves exactly with u, which is
+            Assumption 1 for the state the barriers see. 0 disables.
     """
 
     obstacle_margin: float = 0.10
@@ -208,6 +214,7 @@ class Safety:
     anchor_bandwidth: float = 0.0
     tracking_gain: float = 4.0
     barrier_linear_gain: float = 2.0
+    lag_compensation: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -794,6 +801,8 @@ def validate(s: Scenario, obstacle_keys: tuple[str, ...] | None = None) -> None:
     _check(sf.tracking_gain >= 0, "safety.tracking_gain", "must be >= 0", sf.tracking_gain)
     _check(sf.barrier_linear_gain >= 0, "safety.barrier_linear_gain", "must be >= 0",
            sf.barrier_linear_gain)
+    _check(sf.lag_compensation >= 0, "safety.lag_compensation", "must be >= 0",
+           sf.lag_compensation)
     _check(s.payload.mass >= 0, "payload.mass", "must be >= 0", s.payload.mass)
 
     f = s.flight
