@@ -35,7 +35,7 @@ from dm_control import mjcf
 from controllers.geometry import EDGES
 from controllers.vehicle import GRAVITY, QuadrotorParams
 from mjsim.models import QUADROTOR, model_file
-from mjsim.scenario import Scenario
+from mjsim.scenario import PolygonObstacle, Scenario
 
 N_UAVS = 4
 ROTORS_PER_UAV = 4
@@ -127,7 +127,9 @@ class SceneIds:
             UAV edges[k, 0] and is closed on UAV edges[k, 1].
         connects: Loop-closure equality ids, shape (4,).
         diagonal_tendon: Tendon id of the 2-4 diagonal.
-        obstacle_geoms: Obstacle cylinder geom ids, shape (M,).
+        obstacle_geoms: Obstacle geom ids, shape (M,): the disc cylinders, then
+            the box and polygon obstacles (box geoms / convex prism meshes),
+            in the order of ``scenario.obstacles + scenario.polygon_obstacles``.
         floor_geom: Floor plane geom id.
     """
 
@@ -345,6 +347,8 @@ def _scene_bounds(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     points = [scenario.formation.array]
     for o in scenario.obstacles:
         points.append(np.array(o.center)[None] + o.radius * np.array([[-1, -1], [1, 1]]))
+    for polygon in scenario.polygon_obstacles:
+        points.append(np.array(polygon.vertices, dtype=float))
     t, radius = np.array(scenario.target.position), scenario.target.standoff_radius
     points.append(t[None] + radius * np.array([[-1, -1], [1, 1]]))
     allp = np.concatenate(points)
@@ -373,11 +377,14 @@ def _add_environment(root: mjcf.RootElement, scenario: Scenario) -> None:
               size=[half[0] + 5.0, half[1] + 5.0, 0.05], material=floor_mat,
               contype=ENVIRONMENT_CONTYPE, conaffinity=ENVIRONMENT_CONAFFINITY)
 
+    collision = {"material": obstacle_mat, "contype": ENVIRONMENT_CONTYPE,
+                 "conaffinity": ENVIRONMENT_CONAFFINITY}
     for m, o in enumerate(scenario.obstacles):
         world.add("geom", name=f"obstacle{m}", type="cylinder",
                   pos=[o.center[0], o.center[1], o.height / 2], size=[o.radius, o.height / 2],
-                  material=obstacle_mat, contype=ENVIRONMENT_CONTYPE,
-                  conaffinity=ENVIRONMENT_CONAFFINITY)
+                  **collision)
+    for m, polygon in enumerate(scenario.polygon_obstacles, start=len(scenario.obstacles)):
+        _add_polygon_obstacle(root, f"obstacle{m}", polygon, collision)
 
     tx, ty = scenario.target.position
     marker = {"contype": 0, "conaffinity": 0, "group": MARKER_GROUP}
@@ -396,7 +403,8 @@ def _add_environment(root: mjcf.RootElement, scenario: Scenario) -> None:
     # Top-down orthographic view (a plan, like the paper's figures); for an
     # orthographic camera fovy is the vertical extent [m].
     extent = max(2 * half[1], 2 * half[0] / TOP_CAMERA_ASPECT)
-    above = max([o.height for o in scenario.obstacles], default=0.0) + 5.0
+    above = max([o.height for o in scenario.obstacles + scenario.polygon_obstacles],
+                default=0.0) + 5.0
     world.add("camera", name="top", pos=[centre[0], centre[1], above],
               xyaxes=[1, 0, 0, 0, 1, 0], projection="orthographic", fovy=extent)
 
@@ -404,7 +412,10 @@ def _add_environment(root: mjcf.RootElement, scenario: Scenario) -> None:
     # on the world body follows the centre of mass of everything that moves.
     start = scenario.formation.array.mean(axis=0)
     ahead = np.array(scenario.target.position) - start
-    ahead /= max(float(np.linalg.norm(ahead)), 1e-9)
+    distance = float(np.linalg.norm(ahead))
+    # A target on the start centroid gives no direction: look along +x then
+    # (the view direction must not be vertical, or "right" is undefined).
+    ahead = ahead / distance if distance > 1e-9 else np.array([1.0, 0.0])
     look_at = np.array([start[0], start[1], scenario.formation.altitude])
     eye = look_at + np.array([-5.0 * ahead[0], -5.0 * ahead[1], 3.5])
     back = (eye - look_at) / np.linalg.norm(eye - look_at)
@@ -413,6 +424,67 @@ def _add_environment(root: mjcf.RootElement, scenario: Scenario) -> None:
     up = np.cross(back, right)
     world.add("camera", name="chase", mode="trackcom", pos=list(eye),
               xyaxes=list(right) + list(up), fovy=50.0)
+
+
+RECTANGLE_TOLERANCE = 1e-9
+"""Largest |cos| between adjacent sides, and relative difference of opposite
+sides, of a 4-gon modelled as a box geom rather than a prism mesh [-]."""
+
+
+def box_geometry(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(centre (2,) [m], half sizes (2,) [m], yaw [rad]) if the counter-clockwise
+    polygon ``vertices`` (K, 2) [m] is a rectangle, else None.
+
+    Half size 0 runs along the side from vertex 0 to vertex 1, whose direction
+    is the yaw; a box obstacle of the schema comes back with its own
+    centre, size / 2 and (modulo pi) yaw.
+    """
+    v = np.asarray(vertices, dtype=float)
+    if v.shape != (4, 2):
+        return None
+    sides = np.roll(v, -1, axis=0) - v
+    lengths = np.linalg.norm(sides, axis=1)
+    unit = sides / lengths[:, None]
+    square = all(abs(float(unit[k] @ unit[(k + 1) % 4])) <= RECTANGLE_TOLERANCE for k in range(4))
+    parallel = all(abs(lengths[k] - lengths[k + 2]) <= RECTANGLE_TOLERANCE * lengths.max()
+                   for k in range(2))
+    if not (square and parallel):
+        return None
+    yaw = math.atan2(sides[0, 1], sides[0, 0])
+    return v.mean(axis=0), lengths[:2] / 2, yaw
+
+
+def prism_vertices(vertices: np.ndarray, height: float) -> np.ndarray:
+    """Corners of the vertical prism over ``vertices`` (K, 2) [m] from z = 0 to
+    ``height`` [m]: the K bottom corners, then the K top ones, (2K, 3) [m]."""
+    v = np.asarray(vertices, dtype=float)
+    k = v.shape[0]
+    return np.concatenate([np.c_[v, np.zeros(k)], np.c_[v, np.full(k, float(height))]])
+
+
+def _add_polygon_obstacle(root: mjcf.RootElement, name: str, polygon: PolygonObstacle,
+                          collision: dict) -> None:
+    """A rectangle as a box geom, any other convex polygon as a prism mesh.
+
+    The mesh is given by its corners only: MuJoCo takes the convex hull of
+    a mesh's vertices for collision (and for rendering when no faces are
+    given), which for a convex footprint is the prism itself. Its vertices
+    are relative to the footprint's vertex mean, where the geom is placed.
+    """
+    vertices = np.array(polygon.vertices, dtype=float)
+    box = box_geometry(vertices)
+    if box is not None:
+        centre, half, yaw = box
+        root.worldbody.add("geom", name=name, type="box",
+                           pos=[centre[0], centre[1], polygon.height / 2],
+                           size=[half[0], half[1], polygon.height / 2],
+                           quat=[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)], **collision)
+        return
+    anchor = vertices.mean(axis=0)
+    corners = prism_vertices(vertices - anchor, polygon.height)
+    mesh = root.asset.add("mesh", name=f"{name}_prism", vertex=corners.ravel().tolist())
+    root.worldbody.add("geom", name=name, type="mesh", mesh=mesh,
+                       pos=[anchor[0], anchor[1], 0.0], **collision)
 
 
 # ---------------------------------------------------------------- compiling

@@ -39,7 +39,7 @@ from mjsim.guidance import guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
 from mjsim.metrics import obstacle_clearances
 from mjsim.runlog import RunLog
-from mjsim.scenario import Scenario, ScenarioError
+from mjsim.scenario import Scenario
 
 FEEDFORWARD_WINDOW = 5
 """Control periods over which the reference velocity is averaged (50 ms)."""
@@ -143,17 +143,6 @@ def flight_gains(scenario: Scenario, compensation: str) -> FlightGains:
                        yaw_kp=f.yaw_kp, yaw_kd=f.yaw_kd, max_tilt=f.max_tilt)
 
 
-def require_modelled_obstacles(scenario: Scenario) -> None:
-    """Refuse box and polygon obstacles, which the MJCF (mjsim/assembly.py)
-    has no collision geometry for yet; the QP has rows for them, so
-    ``mjsim kinematic`` flies them. Raises ScenarioError (one line)."""
-    if scenario.polygon_obstacles:
-        raise ScenarioError(
-            f"obstacles: box and polygon obstacles are not in the MuJoCo model yet (physics runs "
-            f"fly disc obstacles only; mjsim kinematic flies them); this scenario has "
-            f"{len(scenario.polygon_obstacles)}")
-
-
 def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                 qp: CbfQp | None = None) -> RunLog:
     """Fly ``scenario`` on the MuJoCo plant.
@@ -163,7 +152,6 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     non-finite the run stops there; the partial log is returned with
     ``extra["unstable"] = 1`` and the reason in ``events``.
     """
-    require_modelled_obstacles(scenario)
     duration = scenario.sim.duration if options.duration is None else options.duration
     payload_mass = scenario.payload.mass if options.payload_mass is None else options.payload_mass
     compensation = options.compensation or scenario.flight.compensation

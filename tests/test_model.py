@@ -529,3 +529,112 @@ def test_the_scene_steps_at_the_scenarios_timestep(timestep) -> None:
     scenario = load_scenario().with_overrides(**{"sim.timestep": timestep})
     model, _ = compile_scene(scenario, 1.0)
     assert model.opt.timestep == timestep
+
+
+# ---------------------------------------------------------------- box and polygon obstacles
+
+
+def polygon_scene() -> Scenario:
+    """A disc, a yawed box, a box typed as a polygon and a pentagon, with heights."""
+    from mjsim.scenario import parse_scenario
+
+    return parse_scenario({
+        "name": "polygons",
+        "formation": {"positions": [[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]]},
+        "target": {"position": [10.0, 4.0], "standoff_radius": math.sqrt(2.0)},
+        "obstacles": [
+            {"type": "box", "center": [6.0, 1.5], "size": [1.2, 0.5], "yaw": 0.4, "height": 3.0},
+            {"center": [6.0, 6.0], "radius": 0.5},
+            {"type": "polygon", "vertices": [[7.0, 3.0], [7.0, 3.6], [8.0, 3.6], [8.0, 3.0]]},
+            {"type": "polygon", "height": 2.5,
+             "vertices": [[7.2, 5.0], [8.0, 4.6], [8.6, 5.1], [8.3, 6.0], [7.4, 5.9]]},
+        ]})
+
+
+def box_corners(center, size, yaw, height) -> np.ndarray:
+    """The 8 corners of a yawed box standing on the floor, written out (8, 3) [m]."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = []
+    for z in (0.0, height):
+        for u in (-0.5, 0.5):
+            for v in (-0.5, 0.5):
+                x, y = u * size[0], v * size[1]
+                out.append((center[0] + c * x - s * y, center[1] + s * x + c * y, z))
+    return np.array(out)
+
+
+def geom_box_corners(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> np.ndarray:
+    half = model.geom_size[g]
+    local = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+    return data.geom_xpos[g] + local @ data.geom_xmat[g].reshape(3, 3).T
+
+
+def mesh_world_vertices(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> np.ndarray:
+    mesh = model.geom_dataid[g]
+    first, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+    return data.geom_xpos[g] + model.mesh_vert[first:first + count] @ data.geom_xmat[g].reshape(3, 3).T
+
+
+def same_points(a: np.ndarray, b: np.ndarray, atol: float = 1e-6) -> bool:
+    """Equal as sets of points (each point of one within atol of one of the other)."""
+    dist = np.linalg.norm(a[:, None] - b[None], axis=2)
+    return a.shape == b.shape and bool((dist.min(1) < atol).all() and (dist.min(0) < atol).all())
+
+
+def test_boxes_compile_to_box_geoms_and_polygons_to_prism_meshes() -> None:
+    s = polygon_scene()
+    model, ids = compile_scene(s)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    # Discs first, then boxes and polygons in file order.
+    assert ids.obstacle_geoms.shape == (4,)
+    types = model.geom_type[ids.obstacle_geoms].tolist()
+    assert types == [mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_BOX,
+                     mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_MESH]
+    _, box, rect, pentagon = ids.obstacle_geoms
+    # The box: corners of the file's centre, size and yaw, z from 0 to its height.
+    assert same_points(geom_box_corners(model, data, box),
+                       box_corners((6.0, 1.5), (1.2, 0.5), 0.4, 3.0))
+    # The rectangle typed as vertices: a box too (default height 4 m).
+    assert same_points(geom_box_corners(model, data, rect),
+                       box_corners((7.5, 3.3), (1.0, 0.6), 0.0, 4.0))
+    # The pentagon: a mesh whose vertices are the typed ones at z = 0 and z = 2.5.
+    typed = np.array([[7.2, 5.0], [8.0, 4.6], [8.6, 5.1], [8.3, 6.0], [7.4, 5.9]])
+    expected = np.concatenate([np.c_[typed, np.zeros(5)], np.c_[typed, np.full(5, 2.5)]])
+    assert same_points(mesh_world_vertices(model, data, pentagon), expected)
+    # Collision setup, group and material exactly as the disc cylinder's.
+    cylinder = ids.obstacle_geoms[0]
+    for g in ids.obstacle_geoms[1:]:
+        for table in (model.geom_contype, model.geom_conaffinity, model.geom_group,
+                      model.geom_matid):
+            assert table[g] == table[cylinder]
+
+
+@pytest.mark.parametrize("kind", ["box", "pentagon"])
+@pytest.mark.parametrize("gap, touches", [(-0.005, True), (0.005, False)])
+def test_rotor_disc_touching_a_polygon_obstacle_is_a_collision(kind: str, gap: float,
+                                                               touches: bool) -> None:
+    """UAV 1 turned so that rotor 0 faces a face of the box or the pentagon (the
+    only obstacle), its disc edge 5 mm into or 5 mm short of the face's midpoint;
+    face and outward normal from the typed vertices."""
+    full = polygon_scene()
+    keep = full.polygon_obstacles[0 if kind == "box" else 2]
+    s = replace(full, obstacles=(), polygon_obstacles=(keep,))
+    model, ids = compile_scene(s)
+    data = mujoco.MjData(model)
+    vertices = np.array(keep.vertices)
+    a, b = vertices[0], vertices[1]  # counter-clockwise, so outward is to the right
+    tangent = (b - a) / np.linalg.norm(b - a)
+    outward = np.array([tangent[1], -tangent[0]])
+    yaw = math.atan2(-outward[1], -outward[0]) - math.pi / 4  # rotor 0 is at +45 deg
+    toward = -outward
+    rim = (a + b) / 2 + gap * outward  # the disc edge nearest the face
+    body_xy = rim - (PARAMS.arm_length + PARAMS.rotor_radius) * toward
+    adr = ids.qpos_adr[0]
+    data.qpos[adr:adr + 2] = body_xy
+    data.qpos[adr + 3:adr + 7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    mujoco.mj_forward(model, data)
+    assert (count_obstacle_contacts(model, data, ids) > 0) == touches
+    if touches:
+        prop0 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "uav1/prop0")
+        assert prop0 in data.contact.geom[: data.ncon]
