@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from controllers.geometry import EDGES
+from mjsim.closest import polygon_closest_points
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
@@ -34,6 +35,10 @@ def _draw_world(ax: plt.Axes, scenario: Scenario) -> None:
     for m, obstacle in enumerate(scenario.obstacles):
         ax.add_patch(plt.Circle(obstacle.center, obstacle.radius, color="0.55", alpha=0.6))
         ax.annotate(f"O{m + 1}", obstacle.center, ha="center", va="center", fontsize=8)
+    for m, polygon in enumerate(scenario.polygon_obstacles, start=len(scenario.obstacles)):
+        ax.add_patch(plt.Polygon(polygon.vertices, closed=True, color="0.55", alpha=0.6))
+        ax.annotate(f"O{m + 1}", np.mean(polygon.vertices, axis=0), ha="center", va="center",
+                    fontsize=8)
     target = scenario.target
     ax.add_patch(plt.Circle(target.position, target.standoff_radius, fill=False, ls="--",
                             color="k", lw=1.0, label="standoff circle S"))
@@ -46,7 +51,8 @@ def _draw_world(ax: plt.Axes, scenario: Scenario) -> None:
 
 def fig4_trajectories(log: RunLog, scenario: Scenario, path: Path,
                       title: str = "Fig. 4: trajectories") -> Path:
-    """Paths, obstacles, standoff circle; payload and lambda*-points at 0, 5, 100 s."""
+    """Paths, obstacles, standoff circle; payload and lambda*-points at 0, 5, 100 s
+    (for box and polygon obstacles with a line to the obstacle's nearest point)."""
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     _draw_world(ax, scenario)
     for k in range(4):
@@ -59,6 +65,12 @@ def fig4_trajectories(log: RunLog, scenario: Scenario, path: Path,
         if log.lambda_point.shape[1]:
             ax.plot(log.lambda_point[i, :, 0], log.lambda_point[i, :, 1], "x", color="C1", ms=7,
                     mew=2, label="lambda*-points" if n == 0 else None)
+        if scenario.polygon_obstacles:
+            lam, surface, _ = polygon_closest_points(log.p[i], scenario)
+            for a, b in zip(lam, surface):
+                ax.plot([a[0], b[0]], [a[1], b[1]], color="C1", lw=0.7, ls=":", alpha=0.7)
+            ax.plot(lam[:, 0], lam[:, 1], "x", color="C1", ms=7, mew=2,
+                    label="lambda*-points" if n == 0 and not log.lambda_point.shape[1] else None)
         ax.annotate(f"t={log.t[i]:.0f} s", ring[0], textcoords="offset points", xytext=(-8, 6),
                     fontsize=8)
     ax.set_title(title)
@@ -82,6 +94,10 @@ def fig5_distances(log: RunLog, scenario: Scenario, path: Path) -> Path:
     ax_a.legend(fontsize=7, ncol=4)
     for m in range(log.h_obstacle.shape[1]):
         ax_b.plot(log.t, log.h_obstacle[:, m], label=f"O{m + 1}")
+    if scenario.polygon_obstacles:  # the logs carry the discs' barriers only
+        _, _, h_polygons = polygon_closest_points(log.p, scenario)
+        for m in range(h_polygons.shape[1]):
+            ax_b.plot(log.t, h_polygons[:, m], label=f"O{log.h_obstacle.shape[1] + m + 1}")
     ax_b.axhline(0.0, color="k", lw=0.8)
     ax_b.set_ylabel("closest distance [m]")
     ax_b.set_xlabel("t [s]")

@@ -22,11 +22,13 @@ lit, depth-tested and projected by the same camera as the plant:
 * each obstacle's lambda*-point (log ``lambda_point``) as a sphere at the
   hardpoints' altitude, with a line to the nearest point of the obstacle's
   surface: its length is the barrier h_m = |p_lambda*_m - p_o_m| - R_m (log
-  ``h_obstacle``);
+  ``h_obstacle``); for box and polygon obstacles, which the log does not
+  carry, the closest pair of the logged payload polygon and the obstacle
+  (:func:`mjsim.closest.polygon_closest_points`), discs first;
 * a fading trail of each vehicle's hardpoint over the last ``trail_seconds``;
 * the 2-4 diagonal tendon, coloured by its strain (L - L_rest) / L_rest:
   blue compressed, white at rest, red stretched, full colour at the end stops;
-* a two-line text label (t, minimum obstacle clearance from ``h_obstacle``,
+* a two-line text label (t, minimum obstacle clearance over all obstacles,
   3-D edge drift from ``extra["hardpoints"]``, diagonal strain).
   ``mujoco.Renderer`` has no 2-D overlay call, so each line is an
   ``mjGEOM_LABEL`` geom placed just in front of the camera, over a translucent
@@ -63,6 +65,7 @@ import numpy as np
 
 from controllers.geometry import EDGES
 from mjsim.assembly import DIAGONAL, TOP_CAMERA_ASPECT, SceneIds, compile_scene
+from mjsim.closest import polygon_closest_points
 from mjsim.figures import UAV_COLORS
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario, load_scenario
@@ -362,14 +365,22 @@ class Replay:
             hard = np.concatenate([log.p, np.full(log.p.shape[:2] + (1,),
                                                   scenario.formation.altitude)], axis=2)
         z = float(hard[k, :, 2].mean())
-        m = log.lambda_point.shape[1]
-        lam = np.concatenate([log.lambda_point[k], np.full((m, 1), z)], axis=1)
+        m_disc = log.lambda_point.shape[1]
+        lam = np.concatenate([log.lambda_point[k], np.full((m_disc, 1), z)], axis=1)
         surface = lam.copy()
-        if m:
+        h = log.h_obstacle[k]
+        if m_disc:
             centers, radii = scenario.obstacle_centers, scenario.obstacle_radii
             away = lam[:, :2] - centers
             dist = np.linalg.norm(away, axis=1, keepdims=True)
             surface[:, :2] = centers + radii[:, None] * away / np.maximum(dist, 1e-12)
+        if scenario.polygon_obstacles:  # not in the log: from the logged positions
+            lam_poly, surface_poly, h_poly = polygon_closest_points(log.p[k], scenario)
+            height = np.full((lam_poly.shape[0], 1), z)
+            lam = np.concatenate([lam, np.c_[lam_poly, height]])
+            surface = np.concatenate([surface, np.c_[surface_poly, height]])
+            h = np.concatenate([h, h_poly])
+        m = lam.shape[0]
 
         rate = 1.0 / max(float(np.median(np.diff(log.t))), 1e-9) if log.t.size > 1 else 1.0
         stride = max(1, round(rate / TRAIL_RATE))
@@ -382,8 +393,8 @@ class Replay:
         edges = np.linalg.norm(hard[k, EDGES[:, 0]] - hard[k, EDGES[:, 1]], axis=1)
         drift = float(np.abs(edges - d).max())
         if m:
-            worst = int(log.h_obstacle[k].argmin())
-            clearance = f"{float(log.h_obstacle[k, worst]):+.3f} m (O{worst + 1})"
+            worst = int(h.argmin())
+            clearance = f"{float(h[worst]):+.3f} m (O{worst + 1})"
         else:
             clearance = "none"
         rest = float(self.model.tendon_lengthspring[self.ids.diagonal_tendon, 0])
