@@ -638,3 +638,19 @@ def test_rotor_disc_touching_a_polygon_obstacle_is_a_collision(kind: str, gap: f
     if touches:
         prop0 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "uav1/prop0")
         assert prop0 in data.contact.geom[: data.ncon]
+
+
+def test_chase_camera_is_finite_when_the_target_is_the_start_centroid(paper: Scenario) -> None:
+    """No start -> target direction: the chase camera looks along +x, from behind
+    and above the start, level (its x axis horizontal)."""
+    centred = paper.with_overrides(**{"target.position": [2.0, 4.0], "obstacles": []})
+    model, _ = compile_scene(centred)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    cam = model.camera("chase").id
+    assert np.all(np.isfinite(model.cam_pos[cam])) and np.all(np.isfinite(model.cam_quat[cam]))
+    axes = data.cam_xmat[cam].reshape(3, 3)  # columns: camera x, y, z (looks along -z)
+    forward = -axes[:, 2]
+    assert forward[0] > 0.5 and abs(forward[1]) < 1e-9 and forward[2] < 0
+    assert abs(axes[2, 0]) < 1e-9
+    np.testing.assert_allclose(model.cam_pos[cam][:2], [2.0 - 5.0, 4.0], atol=1e-9)

@@ -532,3 +532,88 @@ def test_replayed_run_renders_the_live_simulation_frames(
             assert np.array_equal(frame, replayed[i]), (i, np.abs(
                 frame.astype(int) - replayed[i]).max())
     assert psnr(replayed[0], replayed[-1]) < 40, "the drift should be visible"
+
+
+# ---------------------------------------------------------------- box and polygon obstacles
+
+
+def _segment_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|q - segment(a, b)| for points q (..., 2)."""
+    e = b - a
+    t = np.clip(((q - a) @ e) / (e @ e), 0.0, 1.0)
+    return np.linalg.norm(q - a - t[..., None] * e, axis=-1)
+
+
+def _signed_distance_px(q: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """Signed distance of points q (..., 2) to the convex polygon ``corners`` (K, 2),
+    negative inside, either orientation."""
+    nxt = np.roll(corners, -1, axis=0)
+    dist = np.min([_segment_distance(q, a, b) for a, b in zip(corners, nxt)], axis=0)
+    cross = [(b[0] - a[0]) * (q[..., 1] - a[1]) - (b[1] - a[1]) * (q[..., 0] - a[0])
+             for a, b in zip(corners, nxt)]
+    inside = np.all(np.array(cross) > 0, axis=0) | np.all(np.array(cross) < 0, axis=0)
+    return np.where(inside, -dist, dist)
+
+
+def warehouse() -> Scenario:
+    from mjsim.scenario import load_scenario
+
+    return load_scenario(Path(__file__).parents[1] / "mjsim" / "scenarios" / "warehouse.toml")
+
+
+def test_box_and_polygon_obstacles_cover_exactly_their_projected_footprints(gl: None) -> None:
+    """Plan view of the warehouse: each box and polygon obstacle is red inside its
+    footprint (the typed vertices projected at its height) and not beyond it."""
+    s = warehouse()
+    model, ids = compile_scene(s)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    with SceneRenderer(model, ids, RenderOptions(camera="top", resolution=(W, H))) as renderer:
+        image = renderer.render(data).copy()
+        band, cam = renderer.label_band_px[0], renderer.camera_ids[0]
+    red = reddish(image)
+    rows, cols = np.mgrid[0:H, 0:W]
+    pixels = np.stack([cols + 0.5, rows + 0.5], axis=-1)
+    assert s.polygon_obstacles and not s.obstacles
+    for m, polygon in enumerate(s.polygon_obstacles):
+        top = np.c_[np.array(polygon.vertices), np.full(len(polygon.vertices), polygon.height)]
+        corners = project(model, data, cam, W, H, band, top)
+        sd = _signed_distance_px(pixels, corners)
+        inside, rim = sd < -1.5, (sd > 1.5) & (sd < 12.0)
+        assert inside.sum() > 100, m
+        assert red[inside].mean() > 0.99, f"obstacle {m}: footprint not filled"
+        assert red[rim].mean() < 0.01, f"obstacle {m}: red outside its footprint"
+
+
+def test_annotations_give_the_closest_pair_of_each_polygon_obstacle() -> None:
+    """The overlay's lambda*-point lies on the payload polygon, its surface point on
+    the obstacle's boundary, and their distance is the brute-force signed
+    distance (tests/test_polygon_runs.py); the label names the nearest obstacle."""
+    from test_polygon_runs import brute_sd
+
+    s = warehouse()
+    model, ids = compile_scene(s)
+    rng = np.random.default_rng(12)
+    samples = 6
+    p = s.formation.array[None] + rng.uniform(-0.6, 0.6, (samples, 1, 2))
+    p = p + np.array([1.0, 0.0]) * np.arange(samples)[:, None, None] * 0.5
+    log = RunLog(mode="physics", t=np.arange(samples) * 0.01, p=p, u=np.zeros_like(p),
+                 h_obstacle=np.zeros((samples, 0)), h_shape=np.ones(samples),
+                 lambda_point=np.zeros((samples, 0, 2)), slack=np.zeros((samples, 2)),
+                 qp_fallback=np.zeros(samples, dtype=bool), extra={}, events=[],
+                 wall_time_s=0.0)
+    replay = Replay(Path("."), s, log, model, ids, 1.0, "rebuilt")
+    for k in range(samples):
+        ann = replay.annotations(k, 0.0)
+        assert ann.lambda_points.shape == (len(s.polygon_obstacles), 3)
+        np.testing.assert_allclose(ann.lambda_points[:, 2], s.formation.altitude)
+        h = []
+        for m, polygon in enumerate(s.polygon_obstacles):
+            core = np.array(polygon.vertices)
+            lam, surface = ann.lambda_points[m, :2], ann.surface_points[m, :2]
+            h.append(float(brute_sd(p[k], core)[0]))
+            assert np.linalg.norm(lam - surface) == pytest.approx(h[-1], abs=1e-9)
+            assert abs(_signed_distance_px(lam, p[k])) < 1e-9  # on the payload's boundary
+            assert abs(_signed_distance_px(surface, core)) < 1e-9  # on the obstacle's
+        worst = int(np.argmin(h))
+        assert f"{h[worst]:+.3f} m (O{worst + 1})" in ann.lines[0]
