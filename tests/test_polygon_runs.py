@@ -405,3 +405,58 @@ def test_physics_step_clearance_covers_polygons() -> None:
                           ring_point_sd(final[None], np.array([6.0, 8.0]))] - 0.5
     np.testing.assert_allclose(clear[:, 0], expected_disc, atol=1e-12)
     np.testing.assert_allclose(clear[:, 1], expected_box, atol=1e-12)
+
+
+# ---------------------------------------------------------------- physics contacts
+
+
+def wedge_scenario(duration: float, gamma: float = 100.0):
+    """A wedge whose tip points at the middle of the formation's front edge,
+    0.6 m ahead of it, on the straight line to the target; obstacle gain
+    gamma = 100 by default (10x the paper's), so eq. (19) as printed lets the
+    formation close in on it faster than the vehicles can stop."""
+    return parse_scenario({
+        "name": "wedge", "formation": {"positions": START},
+        "target": {"position": [8.0, 4.0], "standoff_radius": math.sqrt(2.0)},
+        "guidance": {"gamma": gamma}, "sim": {"duration": duration},
+        "obstacles": [{"type": "polygon", "vertices": [[3.6, 4.0], [5.0, 2.5], [5.0, 5.5]]}]})
+
+
+def test_physics_boom_touching_a_polygon_is_a_contact_and_the_safe_run_has_none() -> None:
+    """Eq. (19) as printed (no margins, record_state) on the MuJoCo plant lets
+    the front boom graze the wedge's tip: a sample where the closest payload point is inside an
+    edge, far from both vehicles, closer than the boom radius, and the model at
+    that logged state has a boom-wedge contact; the run counts contacts. With
+    the default safety layer and the paper's gamma = 10: no contact and
+    positive clearance throughout. (At gamma = 100 the safety layer's 0.1 m
+    margin is not enough on this plant: one contact; README.)"""
+    import mujoco
+
+    from mjsim.assembly import BOOM_RADIUS, compile_scene
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = wedge_scenario(8.0)
+    core = np.array(s.polygon_obstacles[0].vertices)
+    log = run_physics(s, PhysicsOptions(with_safety=False, duration=8.0))
+    clearance = brute_sd(log.p, core)
+    k = int(clearance.argmin())
+    assert clearance[k] < BOOM_RADIUS
+    assert int(log.extra["collisions"]) > 0
+    # Where it grazes: the nearest payload point to the tip, on edge (i, j).
+    tip = core[0]
+    edges = [(0, 1), (1, 2), (2, 3), (3, 0)]
+    dist = [_point_segment(tip, log.p[k, i], log.p[k, j]) for i, j in edges]
+    i, j = edges[int(np.argmin(dist))]
+    assert min(np.linalg.norm(log.p[k, i] - tip), np.linalg.norm(log.p[k, j] - tip)) > 0.5
+    model, ids = compile_scene(s)
+    data = mujoco.MjData(model)
+    data.qpos[:] = log.extra["qpos"][k]  # inspection of the logged state only
+    mujoco.mj_forward(model, data)
+    pairs = {tuple(sorted(map(int, c.geom))) for c in data.contact[: data.ncon]}
+    wedge = int(ids.obstacle_geoms[0])
+    assert any(tuple(sorted((int(b), wedge))) in pairs for b in ids.boom_geoms)
+
+    safe = run_physics(wedge_scenario(8.0, gamma=10.0),
+                       PhysicsOptions(with_safety=True, record_state=False, duration=8.0))
+    assert int(safe.extra["collisions"]) == 0
+    assert safe.extra["step_clearance"].min() > 0
