@@ -1,5 +1,5 @@
-"""Seeded random scenarios for ``mjsim campaign``: disc obstacles between a
-rotated start square and a random target.
+"""Seeded random scenarios for ``mjsim campaign``: disc, box and polygon
+obstacles between a rotated start square and a random target.
 
 Scenario ``i`` of seed ``S`` draws from the ``i``-th child of
 ``numpy.random.SeedSequence(S)``, so it depends on ``S`` and ``i`` only: the
@@ -14,15 +14,17 @@ d, and draws, in this order:
    (-d/2, -d/2), (+d/2, -d/2), (+d/2, +d/2) in ring order) rotated by theta
    about ``start_center``;
 3. the target, uniform in ``target_region``; the standoff radius is the base's;
-4. the obstacles one at a time: centre uniform in ``obstacle_region``,
-   radius uniform in ``obstacle_radius``, redrawn (up to
-   :data:`PLACEMENT_TRIES` times) until all of these hold:
+4. the obstacles one at a time: its type, uniform over ``obstacle_types``
+   (drawn only when there is more than one, so a single type spends no
+   random numbers on it), its centre uniform in ``obstacle_region`` and its
+   shape (below), redrawn (up to :data:`PLACEMENT_TRIES` times) until all
+   of these hold:
 
    - start: the obstacle's surface is at least C from the start polygon
-     (signed distance from its centre to the filled square minus its
-     radius >= C);
-   - target: it is at least C outside the standoff circle
-     (|centre - target| - radius >= R + C), so any formation on the
+     (the signed distance between the filled square and the obstacle,
+     :func:`controllers.convex.ring_distances`, >= C);
+   - target: it is at least C outside the standoff circle (the target's
+     signed distance to the obstacle >= R + C), so any formation on the
      standoff circle is clear of it by C: arrival is possible by
      construction;
    - overlap rule: obstacles do not overlap; the surfaces of any two are at
@@ -35,6 +37,19 @@ d, and draws, in this order:
    and on the standoff circle. If an obstacle cannot be placed, steps 2-4
    are redrawn with the same count (at most :data:`SCENARIO_TRIES` times;
    then the options are reported as infeasible).
+
+The shapes, all sized by ``obstacle_radius`` = (r_min, r_max):
+
+- ``circle``: a disc of radius r uniform in [r_min, r_max];
+- ``box``: half side lengths each uniform in [r_min, r_max] (sides 0.6 to
+  2.0 m by default, the discs' diameters) and yaw uniform in [-pi/2, pi/2);
+- ``polygon``: K uniform in :data:`POLYGON_VERTICES` corners on a circle of
+  radius r uniform in [r_min, r_max], at angles 2 pi k / K + phi plus a
+  jitter uniform within +-:data:`POLYGON_JITTER` of the spacing (phi
+  uniform), then squeezed along a random direction by a factor uniform in
+  [:data:`POLYGON_MIN_ASPECT`, 1]. Points on a circle in angular order are
+  in convex position and an affine squeeze keeps them so: the polygon is
+  convex and fits in the disc of radius r (a disc's size range).
 
 Every scenario then goes through the scenario parser
 (:func:`mjsim.scenario.parse_scenario`) before it is used or written.
@@ -51,6 +66,14 @@ from typing import Any
 
 import numpy as np
 
+from controllers.convex import (
+    ConvexObstacle,
+    PolygonError,
+    convex_polygon,
+    disc,
+    point_distances,
+    ring_distances,
+)
 from controllers.geometry import signed_distance_to_polygon
 from mjsim.runlog import atomic_write_bytes
 from mjsim.scenario import Scenario, ScenarioError, parse_scenario, scenario_to_toml
@@ -63,6 +86,14 @@ SCENARIO_TRIES = 100
 """Redraws of one scenario before the options are reported as infeasible."""
 MAX_SCENARIOS = 10_000
 """Largest --n (names carry four digits)."""
+OBSTACLE_TYPES = ("circle", "box", "polygon")
+"""Values of ``--obstacle-types`` (comma-separated, distinct)."""
+POLYGON_VERTICES = (3, 7)
+"""Corner count range of a random polygon, inclusive."""
+POLYGON_JITTER = 0.3
+"""Angular jitter of a polygon's corners, as a fraction of their spacing 2 pi / K."""
+POLYGON_MIN_ASPECT = 0.6
+"""Smallest squeeze factor of a random polygon [-]."""
 SQUARE_CORNERS = np.array([[-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5], [0.5, 0.5]])
 """The start square in units of d, UAVs 1..4 in ring order (the paper's layout)."""
 
@@ -87,6 +118,8 @@ class GeneratorOptions:
         obstacle_gap: Smallest distance between two obstacle surfaces [m].
         clearance_extra: Added to the base's obstacle_margin + vehicle_radius
             to give the start and standoff clearance C [m].
+        obstacle_types: Distinct entries of :data:`OBSTACLE_TYPES` that each
+            obstacle's type is drawn from (uniformly).
     """
 
     obstacle_count: tuple[int, int] = (2, 5)
@@ -97,8 +130,14 @@ class GeneratorOptions:
     target_region: tuple[float, float, float, float] = (9.5, 11.0, 2.5, 5.5)
     obstacle_gap: float = 0.1
     clearance_extra: float = CLEARANCE_EXTRA_M
+    obstacle_types: tuple[str, ...] = ("circle",)
 
     def __post_init__(self) -> None:
+        types = self.obstacle_types
+        _require(isinstance(types, tuple) and len(types) > 0
+                 and all(t in OBSTACLE_TYPES for t in types) and len(set(types)) == len(types),
+                 "--obstacle-types", f"must be distinct entries of {','.join(OBSTACLE_TYPES)}",
+                 ",".join(map(str, types)) if isinstance(types, tuple) else types)
         low, high = self.obstacle_count
         _require(all(float(v).is_integer() and v >= 0 for v in (low, high)) and low <= high,
                  "--obstacles", "must be whole numbers 0 <= MIN <= MAX", self.obstacle_count)
@@ -120,10 +159,19 @@ class GeneratorOptions:
                  "--clearance-extra", "must be finite and >= 0 [m]", self.clearance_extra)
 
     def to_toml(self) -> str:
-        """The options as a ``[generator]`` TOML table (one line per option)."""
+        """The options as a ``[generator]`` TOML table (one line per option).
+
+        ``obstacle_types`` is written only when it is not the default
+        (circles), so a circle campaign's settings are those it had before
+        the option existed and its folder is still accepted.
+        """
         lines = ["[generator]"]
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name == "obstacle_types":
+                if value != f.default:
+                    lines.append(f"{f.name} = [{', '.join(chr(34) + v + chr(34) for v in value)}]")
+                continue
             text = (f"[{', '.join(repr(v) for v in value)}]" if isinstance(value, tuple)
                     else repr(value))
             lines.append(f"{f.name} = {text}")
@@ -164,20 +212,81 @@ def _uniform_in(rng: np.random.Generator, box: tuple[float, float, float, float]
     return np.array([rng.uniform(box[0], box[1]), rng.uniform(box[2], box[3])])
 
 
+Drawn = tuple[dict[str, Any], ConvexObstacle]
+"""One placed obstacle: its ``[[obstacles]]`` entry (without height) and its shape."""
+
+
+def _draw_shape(rng: np.random.Generator, kind: str, center: np.ndarray,
+                options: GeneratorOptions) -> Drawn:
+    """An obstacle of ``kind`` about ``center`` [m] (see the module docstring)."""
+    low, high = options.obstacle_radius
+    if kind == "circle":
+        radius = rng.uniform(low, high)
+        return {"center": center.tolist(), "radius": float(radius)}, disc(center, radius)
+    if kind == "box":
+        half = np.array([rng.uniform(low, high), rng.uniform(low, high)])
+        yaw = rng.uniform(-math.pi / 2, math.pi / 2)
+        c, s = math.cos(yaw), math.sin(yaw)
+        corners = center + (SQUARE_CORNERS * 2 * half) @ np.array([[c, s], [-s, c]])
+        entry = {"type": "box", "center": center.tolist(), "size": (2 * half).tolist(),
+                 "yaw": float(yaw)}
+        return entry, convex_polygon(corners)
+    count = int(rng.integers(POLYGON_VERTICES[0], POLYGON_VERTICES[1] + 1))
+    radius = rng.uniform(low, high)
+    spacing = 2 * math.pi / count
+    angles = (rng.uniform(0.0, 2 * math.pi) + spacing * np.arange(count)
+              + rng.uniform(-POLYGON_JITTER, POLYGON_JITTER, count) * spacing)
+    points = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    squeeze = rng.uniform(POLYGON_MIN_ASPECT, 1.0)
+    axis = rng.uniform(0.0, math.pi)
+    u = np.array([math.cos(axis), math.sin(axis)])
+    points = points - (1.0 - squeeze) * np.outer(points @ u, u)
+    vertices = center + points
+    return {"type": "polygon", "vertices": vertices.tolist()}, convex_polygon(vertices)
+
+
+def obstacle_gap(a: ConvexObstacle, b: ConvexObstacle) -> float:
+    """Signed distance between two convex obstacles [m]: that of their cores
+    (:func:`controllers.convex.ring_distances` takes any convex vertex list,
+    or a point, as its first polygon) minus both radii; two discs directly."""
+    if a.is_disc and b.is_disc:
+        return math.dist(a.vertices[0], b.vertices[0]) - a.radius - b.radius
+    return float(ring_distances(a.array[None], b)[0]) - a.radius
+
+
+def _target_gap(target: np.ndarray, shape: ConvexObstacle) -> float:
+    """Signed distance from the target to the obstacle [m]."""
+    if shape.is_disc:
+        return math.dist(shape.vertices[0], target) - shape.radius
+    return float(point_distances(target, shape))
+
+
+def _start_gap(start: np.ndarray, shape: ConvexObstacle) -> float:
+    """Signed distance between the filled start square and the obstacle [m]."""
+    if shape.is_disc:
+        return signed_distance_to_polygon(start, np.array(shape.vertices[0])) - shape.radius
+    return float(ring_distances(start[None], shape)[0])
+
+
 def _place_obstacles(rng: np.random.Generator, count: int, start: np.ndarray,
                      target: np.ndarray, options: GeneratorOptions, clearance: float,
-                     standoff: float) -> list[tuple[np.ndarray, float]] | None:
+                     standoff: float) -> list[Drawn] | None:
     """Random sequential placement under the module's three rules; None if one fails."""
-    placed: list[tuple[np.ndarray, float]] = []
+    placed: list[Drawn] = []
+    types = options.obstacle_types
     for _ in range(count):
         for _ in range(PLACEMENT_TRIES):
+            kind = types[int(rng.integers(len(types)))] if len(types) > 1 else types[0]
             center = _uniform_in(rng, options.obstacle_region)
-            radius = rng.uniform(*options.obstacle_radius)
-            if (math.dist(center, target) - radius >= standoff + clearance  # cheap tests first
-                    and all(math.dist(center, c) - radius - r >= options.obstacle_gap
-                            for c, r in placed)
-                    and signed_distance_to_polygon(start, center) - radius >= clearance):
-                placed.append((center, radius))
+            try:
+                entry, shape = _draw_shape(rng, kind, center, options)
+            except PolygonError:  # a degenerate draw (not seen in practice): redraw
+                continue
+            if (_target_gap(target, shape) >= standoff + clearance  # cheap tests first
+                    and all(obstacle_gap(shape, other) >= options.obstacle_gap
+                            for _, other in placed)
+                    and _start_gap(start, shape) >= clearance):
+                placed.append((entry, shape))
                 break
         else:
             return None
@@ -208,8 +317,10 @@ def _draw(base: Scenario, options: GeneratorOptions, seed: int, index: int,
         if obstacles is not None:
             break
     else:
+        kinds = ("" if options.obstacle_types == ("circle",)
+                 else f"({','.join(options.obstacle_types)}) ")
         raise GeneratorError(
-            f"--obstacle-region: no room for {count} obstacles of radius "
+            f"--obstacle-region: no room for {count} obstacles {kinds}of radius "
             f"{options.obstacle_radius[0]:g}-{options.obstacle_radius[1]:g} m at least "
             f"{clearance:g} m from the start and the standoff circle and "
             f"{options.obstacle_gap:g} m apart (scenario {scenario_name(seed, index)}, "
@@ -219,8 +330,7 @@ def _draw(base: Scenario, options: GeneratorOptions, seed: int, index: int,
     raw["formation"]["positions"] = start.tolist()
     raw["target"]["position"] = target.tolist()
     height = base.obstacles[0].height if base.obstacles else 4.0
-    raw["obstacles"] = [{"center": c.tolist(), "radius": float(r), "height": height}
-                        for c, r in obstacles]
+    raw["obstacles"] = [{**entry, "height": height} for entry, _ in obstacles]
     return parse_scenario(raw, source=f"{scenario_name(seed, index)}.toml")
 
 
@@ -271,6 +381,10 @@ CLI_OPTIONS: tuple[tuple[str, str, int, str, str], ...] = (
 comma-separated numbers, metavar, help."""
 
 
+TYPES_FLAG = "--obstacle-types"
+"""The one non-numeric generator option (GeneratorOptions.obstacle_types)."""
+
+
 def _dest(flag: str) -> str:
     return flag.lstrip("-").replace("-", "_")
 
@@ -283,6 +397,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
         value = getattr(defaults, name)
         shown = ",".join(f"{v:g}" for v in value) if isinstance(value, tuple) else f"{value:g}"
         group.add_argument(flag, metavar=metavar, help=f"{text} (default: {shown})")
+    group.add_argument(TYPES_FLAG, metavar="TYPE,...",
+                       help=f"obstacle types drawn from, any of {','.join(OBSTACLE_TYPES)} "
+                            f"(default: {','.join(defaults.obstacle_types)})")
 
 
 def _numbers(text: str, option: str, count: int) -> tuple[float, ...]:
@@ -314,9 +431,13 @@ def options_from_args(args: argparse.Namespace) -> GeneratorOptions:
                      values)
             values = tuple(int(v) for v in values)
         changes[name] = values[0] if count == 1 else values
+    text = getattr(args, _dest(TYPES_FLAG), None)
+    if text is not None:
+        changes["obstacle_types"] = tuple(part.strip() for part in text.split(","))
     return GeneratorOptions(**changes)
 
 
 def given_options(args: argparse.Namespace) -> list[str]:
     """The generator options given on the command line, as their flags."""
-    return [flag for flag, *_ in CLI_OPTIONS if getattr(args, _dest(flag), None) is not None]
+    flags = [flag for flag, *_ in CLI_OPTIONS] + [TYPES_FLAG]
+    return [flag for flag in flags if getattr(args, _dest(flag), None) is not None]

@@ -183,6 +183,10 @@ def test_infeasible_options_are_reported(paper: Scenario) -> None:
     (["--n", "3", "--seed=-2"], "--seed"),
     (["--seed", "1"], "--n"),
     (["--n", "2", "--base", "missing.toml"], "--base"),
+    (["--n", "3", "--obstacle-types", "box,cube"], "--obstacle-types"),
+    (["--n", "3", "--obstacle-types", "box,box"], "--obstacle-types"),
+    (["--n", "3", "--obstacle-types", ""], "--obstacle-types"),
+    (["--n", "3", "--obstacle-types", "circle,"], "--obstacle-types"),
 ])
 def test_cli_option_errors_exit_2_before_any_work(
         argv: list[str], option: str, tmp_path: Path,
@@ -192,3 +196,117 @@ def test_cli_option_errors_exit_2_before_any_work(
     err = capsys.readouterr().err
     assert err.startswith(f"error: {option}: ") and err.count("\n") == 1, err
     assert not out.exists()
+
+
+# ---------------------------------------------------------------- obstacle types
+
+
+CIRCLE_DIGESTS = {
+    1: "7f011712b45199bbb4626057a0c0a5f8c8acf4fee3fac1cbc7b5679cb0170571",
+    2: "70bc3359319c5f4115cf70a5d40e820bbb4d6595788b7488b11634a62aabe99e",
+    7: "ceba1b37a0d6a6ed33dd52992ff8eab879c85f27468b730d3458446538aac36f",
+}
+"""SHA-256 of the TOMLs of scenarios 0..5 of each seed (paper base, default
+options), concatenated, as the generator wrote them before --obstacle-types."""
+OPTIONS_DIGEST = "07c649c2e5b3444917147d075b2639cd44e19448c667a0e9adfecf7dfb44bba8"
+"""SHA-256 of GeneratorOptions().to_toml() before --obstacle-types (a campaign
+folder's settings: an older circle campaign must still be accepted)."""
+
+MIXED = GeneratorOptions(obstacle_types=("circle", "box", "polygon"))
+
+
+@pytest.mark.parametrize("seed", sorted(CIRCLE_DIGESTS))
+def test_default_circle_scenarios_are_byte_identical_to_before(paper: Scenario, seed: int,
+                                                                tmp_path: Path) -> None:
+    import hashlib
+
+    paths = write_scenarios(generate_scenarios(paper, GeneratorOptions(), 6, seed), tmp_path)
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in paths)).hexdigest()
+    assert digest == CIRCLE_DIGESTS[seed]
+    explicit = GeneratorOptions(obstacle_types=("circle",))
+    assert [scenario_to_toml(s) for s in generate_scenarios(paper, explicit, 6, seed)] \
+        == [p.read_text() for p in paths]
+    assert hashlib.sha256(GeneratorOptions().to_toml().encode()).hexdigest() == OPTIONS_DIGEST
+
+
+def _boundary(vertices: np.ndarray, spacing: float = 1e-3) -> np.ndarray:
+    """Points every <= ``spacing`` m along a closed polygon's boundary (N, 2)."""
+    out = []
+    for a, b in zip(vertices, np.roll(vertices, -1, axis=0)):
+        n = max(1, int(math.ceil(np.hypot(*(b - a)) / spacing)))
+        out.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
+    return np.concatenate(out)
+
+
+def _shape_distance(q: np.ndarray, shape: tuple) -> np.ndarray:
+    """Signed distance from points q (..., 2) to a disc ("disc", centre, r) or a
+    filled convex polygon ("poly", V): brute force, vectorized."""
+    from test_polygon_runs import brute_point_sd
+
+    if shape[0] == "disc":
+        return np.hypot(*(q - shape[1]).T) - shape[2]
+    return brute_point_sd(q, shape[1])
+
+
+def _outline(shape: tuple, spacing: float = 1e-3) -> np.ndarray:
+    if shape[0] == "poly":
+        return _boundary(shape[1], spacing)
+    t = np.linspace(0.0, 2 * np.pi, int(2 * np.pi * shape[2] / spacing) + 1)
+    return shape[1] + shape[2] * np.stack([np.cos(t), np.sin(t)], axis=1)
+
+
+def test_mixed_types_are_valid_convex_and_keep_the_clearances(paper: Scenario) -> None:
+    """All three types occur; each scenario re-parses to itself; boxes and polygons
+    are convex (every vertex on one side of every edge) with sizes in the
+    documented ranges; start, standoff and gap rules by brute force on the
+    boundaries (1 mm sampling, so 1 mm of tolerance)."""
+    from test_polygon_runs import brute_point_sd
+
+    clearance = paper.safety.obstacle_margin + paper.safety.vehicle_radius + 0.1
+    low, high = MIXED.obstacle_radius
+    seen = {"circle": 0, "box": 0, "polygon": 0}
+    for s in generate_scenarios(paper, MIXED, 30, 2):
+        assert parse_scenario(tomllib.loads(scenario_to_toml(s)), source=s.source) == s
+        shapes = [("disc", np.array(o.center), o.radius) for o in s.obstacles]
+        seen["circle"] += len(s.obstacles)
+        for polygon in s.polygon_obstacles:
+            v = np.array(polygon.vertices)
+            for a, b in zip(v, np.roll(v, -1, axis=0)):
+                cross = (b[0] - a[0]) * (v[:, 1] - a[1]) - (b[1] - a[1]) * (v[:, 0] - a[0])
+                assert np.all(cross >= -1e-12)  # counter-clockwise and convex
+            sides = np.hypot(*(np.roll(v, -1, axis=0) - v).T)
+            diameter = max(np.hypot(*(p - q)) for p in v for q in v)
+            if len(v) == 4 and abs((v[1] - v[0]) @ (v[2] - v[1])) < 1e-9:
+                seen["box"] += 1
+                assert np.all(sides >= 2 * low - 1e-9) and np.all(sides <= 2 * high + 1e-9)
+            else:
+                seen["polygon"] += 1
+                assert 3 <= len(v) <= 7 and diameter <= 2 * high + 1e-9
+            shapes.append(("poly", v))
+        ring, target = s.formation.array, np.array(s.target.position)
+        for k, shape in enumerate(shapes):
+            outline = _outline(shape)
+            assert brute_point_sd(outline, ring).min() >= clearance - 1e-3, (s.name, k)
+            assert _shape_distance(ring, shape).min() >= clearance - 1e-12
+            assert float(_shape_distance(target[None], shape)[0]) \
+                >= s.target.standoff_radius + clearance - 1e-12
+            for other in shapes[k + 1:]:
+                assert _shape_distance(outline, other).min() >= MIXED.obstacle_gap - 1e-3
+    assert min(seen.values()) >= 5, seen
+
+
+@pytest.mark.parametrize("kind", ["box", "polygon"])
+def test_a_single_type_draws_only_that_type(paper: Scenario, kind: str) -> None:
+    for s in generate_scenarios(paper, GeneratorOptions(obstacle_types=(kind,)), 8, 3):
+        assert not s.obstacles and s.polygon_obstacles
+        boxes = [len(o.vertices) == 4 and abs(np.subtract(o.vertices[1], o.vertices[0])
+                                              @ np.subtract(o.vertices[2], o.vertices[1])) < 1e-9
+                 for o in s.polygon_obstacles]
+        assert all(boxes) if kind == "box" else not all(boxes)
+
+
+def test_obstacle_types_reach_the_campaign_settings(paper: Scenario) -> None:
+    assert 'obstacle_types = ["circle", "box", "polygon"]' in MIXED.to_toml()
+    assert "obstacle_types" not in GeneratorOptions().to_toml()
+    assert tomllib.loads(MIXED.to_toml())["generator"]["obstacle_types"] == list(
+        MIXED.obstacle_types)

@@ -460,3 +460,79 @@ def test_physics_boom_touching_a_polygon_is_a_contact_and_the_safe_run_has_none(
                        PhysicsOptions(with_safety=True, record_state=False, duration=8.0))
     assert int(safe.extra["collisions"]) == 0
     assert safe.extra["step_clearance"].min() > 0
+
+
+# ---------------------------------------------------------------- the shipped warehouse
+
+
+def warehouse():
+    from mjsim.scenario import load_scenario
+
+    return load_scenario(Path(__file__).parents[1] / "mjsim" / "scenarios" / "warehouse.toml")
+
+
+def test_warehouse_loads_with_a_door_wider_than_the_narrowest_formation() -> None:
+    """Two wall boxes leave a door between them; it is wider than the narrowest
+    admissible formation (the rhombus with |p_13| = delta_min: area / side) and
+    than the start square itself, and both start and target are clear."""
+    s = warehouse()
+    assert not s.obstacles and len(s.polygon_obstacles) == 5
+    walls = [np.array(o.vertices) for o in s.polygon_obstacles[:2]]
+    # Same x-span (one wall), stacked in y with a gap: the door.
+    np.testing.assert_allclose(walls[0][:, 0].min(), walls[1][:, 0].min())
+    low, high = sorted(walls, key=lambda v: v[:, 1].min())
+    door = high[:, 1].min() - low[:, 1].max()
+    d, g = s.edge_length, s.guidance
+    h13, h24 = g.delta_min / 2, math.sqrt(d * d - g.delta_min ** 2 / 4)
+    narrowest = (2 * h13 * h24) / d  # rhombus area / side
+    assert narrowest == pytest.approx(0.968, abs=1e-3)
+    assert door == pytest.approx(2.4, abs=1e-12)
+    assert door > d > narrowest
+    # The start square faces the door: its y-span is inside the door.
+    p = s.formation.array
+    assert low[:, 1].max() < p[:, 1].min() and p[:, 1].max() < high[:, 1].min()
+    assert np.all(p[:, 0] < walls[0][:, 0].min()) and s.target.position[0] > walls[0][:, 0].max()
+
+
+def _through_the_door(log, s) -> None:
+    """Safe at every sample (brute force) and between samples (kinematic: the
+    held segments, brute force; physics: every physics step), no QP failure."""
+    at, between = independent_clearances(log, s)
+    assert np.all(at > 0)
+    if log.mode == "kinematic":
+        assert np.all(between > 0)
+    else:
+        assert log.extra["step_clearance"].min() > 0
+    assert not log.qp_fallback.any()
+
+
+def test_warehouse_short_runs_pass_the_door_safely() -> None:
+    """CI twin of the slow test below: 12 s in each runner, by which time the
+    whole formation is through the wall; 0 contacts on the MuJoCo plant."""
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = warehouse()
+    far_face = max(np.array(o.vertices)[:, 0].max() for o in s.polygon_obstacles[:2])
+    kinematic = run_kinematic(s, duration=12.0)
+    _through_the_door(kinematic, s)
+    assert np.all(kinematic.p[-1, :, 0] > far_face)
+    physics = run_physics(s, PhysicsOptions(duration=12.0, record_state=False))
+    _through_the_door(physics, s)
+    assert np.all(physics.p[-1, :, 0] > far_face)
+    assert int(physics.extra["collisions"]) == 0
+    assert physics.extra["step_clearance"].min() > 0
+
+
+@pytest.mark.slow
+def test_warehouse_full_runs_arrive_safely() -> None:
+    """The shipped 60 s in both runners: arrival, 0 contacts, clearance > 0."""
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = warehouse()
+    for log in (run_kinematic(s), run_physics(s, PhysicsOptions(record_state=False))):
+        _through_the_door(log, s)
+        metrics = compute_metrics(log, s)
+        assert metrics["converged"] and not metrics["deadlock"]
+        assert min(metrics["intersample_clearance_min_m"]) > 0
+        if log.mode == "physics":
+            assert int(log.extra["collisions"]) == 0
