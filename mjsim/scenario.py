@@ -69,9 +69,9 @@ default "disc"."""
 class PolygonObstacle:
     """A vertical prism over a convex polygon; a box is stored as its corners.
 
-    Parsed and validated, but not yet flown: every runner refuses a scenario
-    that has one (:func:`require_disc_obstacles`) until the QP has rows for
-    them (``controllers/convex.py`` has the geometry).
+    The QP's polygon rows use its footprint (``controllers/convex.py``); the
+    MuJoCo scene models a rectangle as a box geom and any other polygon as a
+    convex prism mesh (``mjsim/assembly.py``).
 
     Attributes:
         vertices: K >= 3 corners, counter-clockwise, (x, y) [m]; strictly
@@ -281,7 +281,7 @@ class Scenario:
     source: str = "<memory>"
     polygon_obstacles: tuple[PolygonObstacle, ...] = ()
     """Box and polygon obstacles (``type = "box"`` or ``"polygon"``); discs
-    stay in ``obstacles``. Runners refuse them for now."""
+    stay in ``obstacles``."""
     notes: tuple[str, ...] = field(default=(), compare=False)
     """One-line notes of corrections made while loading (e.g. typed positions
     moved onto the exact ring), for the CLI to print; not part of equality."""
@@ -472,19 +472,6 @@ def _check_obstacle(key: str, obstacle: Obstacle | PolygonObstacle, ring: np.nda
     _check(clearance > 0, key, f"start not in the safe set: the payload polygon is "
            f"{clearance:.6g} m from the obstacle ({where})", value)
     _check(gap > 0, key, f"target.position {list(target)} lies inside this obstacle", value)
-
-
-def require_disc_obstacles(s: Scenario) -> None:
-    """Refuse box and polygon obstacles, which the QP has no rows for yet.
-
-    The one check for every runner: ``mjsim.guidance.qp_params``, through
-    which each runner builds its QP, calls it.
-    """
-    if s.polygon_obstacles:
-        raise ScenarioError(
-            f"obstacles: box and polygon obstacles are parsed but not flown yet (the QP has "
-            f"rows for discs only); this scenario has {len(s.polygon_obstacles)} "
-            f"(got {[list(map(list, p.vertices)) for p in s.polygon_obstacles]})")
 
 
 SQUARE_KEYS = ("center", "heading", "edge_length")
