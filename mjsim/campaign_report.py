@@ -166,6 +166,8 @@ def _thumbnail(ax: Any, run: RunOutcome, folder: BatchFolder) -> bool:
         return False
     for obstacle in scenario.obstacles:
         ax.add_patch(Circle(obstacle.center, obstacle.radius, color="0.55"))
+    for polygon in scenario.polygon_obstacles:
+        ax.add_patch(Polygon(polygon.vertices, closed=True, color="0.55"))
     target = scenario.target
     ax.add_patch(Circle(target.position, target.standoff_radius, fill=False, ls="--",
                         color="0.3", lw=0.8))
@@ -178,7 +180,8 @@ def _thumbnail(ax: Any, run: RunOutcome, folder: BatchFolder) -> bool:
                              [np.add(target.position, target.standoff_radius),
                               np.subtract(target.position, target.standoff_radius)]]
                             + [[np.add(o.center, o.radius), np.subtract(o.center, o.radius)]
-                               for o in scenario.obstacles])
+                               for o in scenario.obstacles]
+                            + [np.array(o.vertices) for o in scenario.polygon_obstacles])
     low, high = points.min(axis=0) - 0.3, points.max(axis=0) + 0.3
     ax.set_xlim(low[0], high[0])
     ax.set_ylim(low[1], high[1])
