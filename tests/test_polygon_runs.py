@@ -536,3 +536,30 @@ def test_warehouse_full_runs_arrive_safely() -> None:
         assert min(metrics["intersample_clearance_min_m"]) > 0
         if log.mode == "physics":
             assert int(log.extra["collisions"]) == 0
+
+
+def test_plan_figures_fill_box_and_polygon_obstacles() -> None:
+    """The figures' world layer has one filled patch per obstacle: discs as
+    circles of their radius, boxes and polygons with exactly the typed corners."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Polygon
+
+    from mjsim.figures import _draw_world
+
+    s = scenario(ROTATED_BOXES, 1.0)
+    fig, ax = plt.subplots()
+    _draw_world(ax, s)
+    circles = [p for p in ax.patches if isinstance(p, Circle) and p.get_fill()]
+    polygons = [p for p in ax.patches if isinstance(p, Polygon)]
+    plt.close(fig)
+    assert [(c.center, c.radius) for c in circles] == [((4.3, 1.2), 0.4)]
+    assert len(polygons) == 4
+    for patch, entry in zip(polygons, ROTATED_BOXES[:4]):
+        corners = box(entry["center"], entry["size"], entry["yaw"])
+        xy = patch.get_xy()[:4]  # closed: the first corner repeats
+        assert patch.get_fill()
+        dist = np.linalg.norm(xy[:, None] - corners[None], axis=2)  # as sets of points
+        assert np.all(dist.min(axis=0) < 1e-12) and np.all(dist.min(axis=1) < 1e-12)
