@@ -521,24 +521,31 @@ def test_disc_scenarios_are_written_as_before() -> None:
     assert parse_scenario(data).obstacles == parse_scenario(BASE).obstacles
 
 
-def test_physics_refuses_polygon_obstacles(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    """The QP flies box and polygon obstacles (tests/test_polygon_runs.py); the MJCF
-    has no geometry for them yet, so run_physics refuses them before any work."""
-    from mjsim.cli import EXIT_INPUT, main
-    from mjsim.physics import PhysicsOptions, run_physics
+def test_physics_flies_polygon_obstacles(tmp_path: Path) -> None:
+    """``mjsim fly`` takes box and polygon obstacles (the MJCF models them,
+    tests/test_model.py): a short run exits 0 and measures one clearance per
+    obstacle, discs then boxes and polygons, the box's from its corners."""
+    import json
+
+    import numpy as np
+
+    from controllers.convex import convex_polygon, ring_distances
+    from mjsim.cli import main
 
     path = write(tmp_path, with_obstacle(BOX))
     s = load_scenario(path)
-    with pytest.raises(ScenarioError) as info:
-        run_physics(s, PhysicsOptions(duration=0.01))
-    message = str(info.value)
-    assert message.startswith("obstacles: box and polygon obstacles are not in the MuJoCo "
-                              "model yet") and "\n" not in message
     out = tmp_path / "out"
-    assert main(["fly", str(path), "--out", str(out), "--duration", "0.1"]) == EXIT_INPUT
-    err = capsys.readouterr().err.splitlines()
-    assert err[-1].startswith("error: obstacles: box and polygon")
-    assert not (out / "metrics.json").exists()
+    assert main(["fly", str(path), "--out", str(out), "--duration", "0.1"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    clearances = metrics["obstacle_clearance_min_m"]
+    assert len(clearances) == len(s.obstacles) + 1
+    c, si = math.cos(0.3), math.sin(0.3)
+    corners = [(6.0 + c * x - si * y, 4.0 + si * x + c * y)
+               for x, y in ((-0.5, -0.3), (0.5, -0.3), (0.5, 0.3), (-0.5, 0.3))]
+    start = ring_distances(s.formation.array[None], convex_polygon(corners))[0]
+    # 0.1 s at <= 1 m/s per UAV: within 0.1 m of the start's clearance.
+    assert abs(clearances[-1] - float(start)) <= 0.1 and clearances[-1] <= float(start) + 1e-9
+    assert np.isfinite(clearances).all()
 
 
 def test_integers_are_numbers(tmp_path: Path) -> None:
