@@ -310,3 +310,16 @@ def test_obstacle_types_reach_the_campaign_settings(paper: Scenario) -> None:
     assert "obstacle_types" not in GeneratorOptions().to_toml()
     assert tomllib.loads(MIXED.to_toml())["generator"]["obstacle_types"] == list(
         MIXED.obstacle_types)
+
+
+def test_obstacle_types_is_refused_with_a_scenario_folder(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    out = tmp_path / "out"
+    assert cli.main(["campaign", "--scenarios", str(folder), "--obstacle-types", "box",
+                     "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --obstacle-types: not used with --scenarios") \
+        and err.count("\n") == 1, err
+    assert not out.exists()
