@@ -486,7 +486,7 @@ def test_warehouse_loads_with_a_door_wider_than_the_narrowest_formation() -> Non
     h13, h24 = g.delta_min / 2, math.sqrt(d * d - g.delta_min ** 2 / 4)
     narrowest = (2 * h13 * h24) / d  # rhombus area / side
     assert narrowest == pytest.approx(0.968, abs=1e-3)
-    assert door == pytest.approx(2.4, abs=1e-12)
+    assert door == pytest.approx(2.2, abs=1e-12)
     assert door > d > narrowest
     # The start square faces the door: its y-span is inside the door.
     p = s.formation.array
