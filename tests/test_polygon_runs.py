@@ -405,3 +405,161 @@ def test_physics_step_clearance_covers_polygons() -> None:
                           ring_point_sd(final[None], np.array([6.0, 8.0]))] - 0.5
     np.testing.assert_allclose(clear[:, 0], expected_disc, atol=1e-12)
     np.testing.assert_allclose(clear[:, 1], expected_box, atol=1e-12)
+
+
+# ---------------------------------------------------------------- physics contacts
+
+
+def wedge_scenario(duration: float, gamma: float = 100.0):
+    """A wedge whose tip points at the middle of the formation's front edge,
+    0.6 m ahead of it, on the straight line to the target; obstacle gain
+    gamma = 100 by default (10x the paper's), so eq. (19) as printed lets the
+    formation close in on it faster than the vehicles can stop."""
+    return parse_scenario({
+        "name": "wedge", "formation": {"positions": START},
+        "target": {"position": [8.0, 4.0], "standoff_radius": math.sqrt(2.0)},
+        "guidance": {"gamma": gamma}, "sim": {"duration": duration},
+        "obstacles": [{"type": "polygon", "vertices": [[3.6, 4.0], [5.0, 2.5], [5.0, 5.5]]}]})
+
+
+def test_physics_boom_touching_a_polygon_is_a_contact_and_the_safe_run_has_none() -> None:
+    """Eq. (19) as printed (no margins, record_state) on the MuJoCo plant lets
+    the front boom graze the wedge's tip: a sample where the closest payload point is inside an
+    edge, far from both vehicles, closer than the boom radius, and the model at
+    that logged state has a boom-wedge contact; the run counts contacts. With
+    the default safety layer and the paper's gamma = 10: no contact and
+    positive clearance throughout. (At gamma = 100 the safety layer's 0.1 m
+    margin is not enough on this plant: one contact; README.)"""
+    import mujoco
+
+    from mjsim.assembly import BOOM_RADIUS, compile_scene
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = wedge_scenario(8.0)
+    core = np.array(s.polygon_obstacles[0].vertices)
+    log = run_physics(s, PhysicsOptions(with_safety=False, duration=8.0))
+    clearance = brute_sd(log.p, core)
+    k = int(clearance.argmin())
+    assert clearance[k] < BOOM_RADIUS
+    assert int(log.extra["collisions"]) > 0
+    # Where it grazes: the nearest payload point to the tip, on edge (i, j).
+    tip = core[0]
+    edges = [(0, 1), (1, 2), (2, 3), (3, 0)]
+    dist = [_point_segment(tip, log.p[k, i], log.p[k, j]) for i, j in edges]
+    i, j = edges[int(np.argmin(dist))]
+    assert min(np.linalg.norm(log.p[k, i] - tip), np.linalg.norm(log.p[k, j] - tip)) > 0.5
+    model, ids = compile_scene(s)
+    data = mujoco.MjData(model)
+    data.qpos[:] = log.extra["qpos"][k]  # inspection of the logged state only
+    mujoco.mj_forward(model, data)
+    pairs = {tuple(sorted(map(int, c.geom))) for c in data.contact[: data.ncon]}
+    wedge = int(ids.obstacle_geoms[0])
+    assert any(tuple(sorted((int(b), wedge))) in pairs for b in ids.boom_geoms)
+
+    safe = run_physics(wedge_scenario(8.0, gamma=10.0),
+                       PhysicsOptions(with_safety=True, record_state=False, duration=8.0))
+    assert int(safe.extra["collisions"]) == 0
+    assert safe.extra["step_clearance"].min() > 0
+
+
+# ---------------------------------------------------------------- the shipped warehouse
+
+
+def warehouse():
+    from mjsim.scenario import load_scenario
+
+    return load_scenario(Path(__file__).parents[1] / "mjsim" / "scenarios" / "warehouse.toml")
+
+
+def test_warehouse_loads_with_a_door_wider_than_the_narrowest_formation() -> None:
+    """Two wall boxes leave a door between them; it is wider than the narrowest
+    admissible formation (the rhombus with |p_13| = delta_min: area / side) and
+    than the start square itself, and both start and target are clear."""
+    s = warehouse()
+    assert not s.obstacles and len(s.polygon_obstacles) == 5
+    walls = [np.array(o.vertices) for o in s.polygon_obstacles[:2]]
+    # Same x-span (one wall), stacked in y with a gap: the door.
+    np.testing.assert_allclose(walls[0][:, 0].min(), walls[1][:, 0].min())
+    low, high = sorted(walls, key=lambda v: v[:, 1].min())
+    door = high[:, 1].min() - low[:, 1].max()
+    d, g = s.edge_length, s.guidance
+    h13, h24 = g.delta_min / 2, math.sqrt(d * d - g.delta_min ** 2 / 4)
+    narrowest = (2 * h13 * h24) / d  # rhombus area / side
+    assert narrowest == pytest.approx(0.968, abs=1e-3)
+    assert door == pytest.approx(2.2, abs=1e-12)
+    assert door > d > narrowest
+    # The start square faces the door: its y-span is inside the door.
+    p = s.formation.array
+    assert low[:, 1].max() < p[:, 1].min() and p[:, 1].max() < high[:, 1].min()
+    assert np.all(p[:, 0] < walls[0][:, 0].min()) and s.target.position[0] > walls[0][:, 0].max()
+
+
+def _through_the_door(log, s) -> None:
+    """Safe at every sample (brute force) and between samples (kinematic: the
+    held segments, brute force; physics: every physics step), no QP failure."""
+    at, between = independent_clearances(log, s)
+    assert np.all(at > 0)
+    if log.mode == "kinematic":
+        assert np.all(between > 0)
+    else:
+        assert log.extra["step_clearance"].min() > 0
+    assert not log.qp_fallback.any()
+
+
+def test_warehouse_short_runs_pass_the_door_safely() -> None:
+    """CI twin of the slow test below: 12 s in each runner, by which time the
+    whole formation is through the wall; 0 contacts on the MuJoCo plant."""
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = warehouse()
+    far_face = max(np.array(o.vertices)[:, 0].max() for o in s.polygon_obstacles[:2])
+    kinematic = run_kinematic(s, duration=12.0)
+    _through_the_door(kinematic, s)
+    assert np.all(kinematic.p[-1, :, 0] > far_face)
+    physics = run_physics(s, PhysicsOptions(duration=12.0, record_state=False))
+    _through_the_door(physics, s)
+    assert np.all(physics.p[-1, :, 0] > far_face)
+    assert int(physics.extra["collisions"]) == 0
+    assert physics.extra["step_clearance"].min() > 0
+
+
+@pytest.mark.slow
+def test_warehouse_full_runs_arrive_safely() -> None:
+    """The shipped 60 s in both runners: arrival, 0 contacts, clearance > 0."""
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = warehouse()
+    for log in (run_kinematic(s), run_physics(s, PhysicsOptions(record_state=False))):
+        _through_the_door(log, s)
+        metrics = compute_metrics(log, s)
+        assert metrics["converged"] and not metrics["deadlock"]
+        assert min(metrics["intersample_clearance_min_m"]) > 0
+        if log.mode == "physics":
+            assert int(log.extra["collisions"]) == 0
+
+
+def test_plan_figures_fill_box_and_polygon_obstacles() -> None:
+    """The figures' world layer has one filled patch per obstacle: discs as
+    circles of their radius, boxes and polygons with exactly the typed corners."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Polygon
+
+    from mjsim.figures import _draw_world
+
+    s = scenario(ROTATED_BOXES, 1.0)
+    fig, ax = plt.subplots()
+    _draw_world(ax, s)
+    circles = [p for p in ax.patches if isinstance(p, Circle) and p.get_fill()]
+    polygons = [p for p in ax.patches if isinstance(p, Polygon)]
+    plt.close(fig)
+    assert [(c.center, c.radius) for c in circles] == [((4.3, 1.2), 0.4)]
+    assert len(polygons) == 4
+    for patch, entry in zip(polygons, ROTATED_BOXES[:4]):
+        corners = box(entry["center"], entry["size"], entry["yaw"])
+        xy = patch.get_xy()[:4]  # closed: the first corner repeats
+        assert patch.get_fill()
+        dist = np.linalg.norm(xy[:, None] - corners[None], axis=2)  # as sets of points
+        assert np.all(dist.min(axis=0) < 1e-12) and np.all(dist.min(axis=1) < 1e-12)
