@@ -100,6 +100,8 @@ UAV_RGB = tuple(tuple(int(c[i:i + 2], 16) / 255 for i in (1, 3, 5)) for c in UAV
 LAMBDA_RGBA = (1.0, 0.55, 0.0, 1.0)
 LAMBDA_RADIUS = 0.05
 """Radius of the lambda*-point spheres [m]."""
+GOAL_RGBA = (0.85, 0.2, 0.9, 0.9)
+"""The escape layer's moving CLF target, and its line to the centroid."""
 
 TENDON_RENDER_RADIUS = 0.02
 """Drawn radius of the diagonal tendon [m] (the model's 6 mm is ~1 px in plan view)."""
@@ -258,6 +260,9 @@ class Annotations:
         trail: Hardpoint path, oldest first, (4, n, 3) [m].
         trail_age: Age of each trail vertex, (n,) [s].
         lines: Label text, one entry per line.
+        goal: The CLF target of the escape layer (``log.extra["clf_target"]``)
+            and the formation's centroid, both at hardpoint altitude, (2, 3)
+            [m], while it differs from the scenario's target; else None.
     """
 
     lambda_points: np.ndarray
@@ -265,6 +270,7 @@ class Annotations:
     trail: np.ndarray
     trail_age: np.ndarray
     lines: tuple[str, ...]
+    goal: np.ndarray | None = None
 
 
 class RenderError(RuntimeError):
@@ -402,7 +408,13 @@ class Replay:
         lines = (f"t = {log.t[k]:6.2f} s     min obstacle clearance {clearance}",
                  (f"edge drift (3-D) {drift:.1e} m     diagonal 2-4 strain "
                   f"{100 * (diag - rest) / rest:+.1f} %"))
-        return Annotations(lam, surface, trail, log.t[k] - log.t[index], lines)
+        goal = None
+        clf_target = log.extra.get("clf_target")
+        if clf_target is not None and k < len(clf_target) and np.linalg.norm(
+                clf_target[k] - np.asarray(scenario.target.position)) > 1e-9:
+            centroid = hard[k].mean(axis=0)
+            goal = np.array([[*clf_target[k], z], centroid])
+        return Annotations(lam, surface, trail, log.t[k] - log.t[index], lines, goal)
 
 
 def frame_samples(t_log: np.ndarray, fps: float, speed: float, start: float = 0.0,
@@ -566,6 +578,12 @@ class SceneRenderer:
                 if not self._has_markers:
                     self._draw_markers(scene)
                 self._draw_lambda(scene, annotations)
+                if annotations.goal is not None:
+                    goal, centroid = annotations.goal
+                    self._add(scene, mujoco.mjtGeom.mjGEOM_SPHERE, (2 * LAMBDA_RADIUS, 0, 0),
+                              goal, GOAL_RGBA)
+                    self._connector(scene, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.3 * LAMBDA_RADIUS,
+                                    centroid, goal, GOAL_RGBA)
                 self._draw_trails(scene, annotations, h)
                 if band:
                     self._draw_label(scene, _GlView(self.gl_camera(view), w, h), band,

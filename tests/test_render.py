@@ -617,3 +617,30 @@ def test_annotations_give_the_closest_pair_of_each_polygon_obstacle() -> None:
             assert abs(_signed_distance_px(surface, core)) < 1e-9  # on the obstacle's
         worst = int(np.argmin(h))
         assert f"{h[worst]:+.3f} m (O{worst + 1})" in ann.lines[0]
+
+
+def test_escape_target_is_drawn_where_it_is_and_only_while_it_moves(
+        gl: None, scene: tuple[mujoco.MjModel, SceneIds], fly_dir: Path) -> None:
+    # From the log: the paper's first second has no detection, so no marker.
+    replay = Replay.load(fly_dir)
+    np.testing.assert_array_equal(replay.log.extra["clf_target"][-1],
+                                  replay.scenario.target.position)
+    assert replay.annotations(len(replay.log.t) - 1, 0.0).goal is None
+    # Drawn: a magenta sphere (0.85, 0.2, 0.9) at the projected CLF target.
+    model, ids = scene
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    z = float(data.site_xpos[ids.hardpoint_sites, 2].mean())
+    goal = np.array([[4.0, 1.0, z], [2.0, 4.0, z]])
+    empty = np.zeros((0, 3))
+    ann = Annotations(empty, empty, np.zeros((4, 1, 3)), np.zeros(1), ("", ""), goal)
+    options = RenderOptions(camera="top", resolution=(W, H), trail_seconds=0.0)
+    with SceneRenderer(model, ids, options) as renderer:
+        plain = renderer.render(data, Annotations(empty, empty, np.zeros((4, 1, 3)),
+                                                  np.zeros(1), ("", ""))).copy()
+        drawn = renderer.render(data, ann).copy()
+        band, cam = renderer.label_band_px[0], renderer.camera_ids[0]
+    u, v = project(model, data, cam, W, H, band, goal[:1])[0].astype(int)
+    r, g, b = drawn[v, u].astype(int)
+    assert r > 150 and b > 150 and g < 120, drawn[v, u]
+    assert not np.array_equal(plain[v, u], drawn[v, u])
