@@ -335,6 +335,7 @@ class Replay:
                               "changed since the run")
         replay = cls(run_dir, scenario, log, model, ids, mass, source)
         replay._check_rebuild()
+        frame_flight(model, log.extra["hardpoints"][:, :, :2])
         return replay
 
     def _check_rebuild(self, tol: float = 1e-9) -> None:
@@ -415,6 +416,29 @@ class Replay:
             centroid = hard[k].mean(axis=0)
             goal = np.array([[*clf_target[k], z], centroid])
         return Annotations(lam, surface, trail, log.t[k] - log.t[index], lines, goal)
+
+
+FLIGHT_PADDING_M = 1.0
+"""Space kept around the flown hardpoints by :func:`frame_flight` [m]."""
+
+
+def frame_flight(model: mujoco.MjModel, xy: np.ndarray) -> None:
+    """Widen the ``top`` camera of ``model`` (in place) so that its plan also
+    covers the flown hardpoints ``xy`` (..., 2) [m], padded by
+    FLIGHT_PADDING_M: an escape route can leave the scenario's own extent.
+    A window that already covers them is left as it is."""
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "top")
+    if cam < 0 or xy.size == 0:
+        return
+    centre, extent = model.cam_pos[cam, :2].copy(), float(model.cam_fovy[cam])
+    half = np.array([extent * TOP_CAMERA_ASPECT / 2, extent / 2])
+    points = xy.reshape(-1, 2)
+    low = np.minimum(centre - half, points.min(axis=0) - FLIGHT_PADDING_M)
+    high = np.maximum(centre + half, points.max(axis=0) + FLIGHT_PADDING_M)
+    if np.all(low >= centre - half) and np.all(high <= centre + half):
+        return
+    model.cam_pos[cam, :2] = (low + high) / 2
+    model.cam_fovy[cam] = max(high[1] - low[1], (high[0] - low[0]) / TOP_CAMERA_ASPECT)
 
 
 def frame_samples(t_log: np.ndarray, fps: float, speed: float, start: float = 0.0,

@@ -644,3 +644,28 @@ def test_escape_target_is_drawn_where_it_is_and_only_while_it_moves(
     r, g, b = drawn[v, u].astype(int)
     assert r > 150 and b > 150 and g < 120, drawn[v, u]
     assert not np.array_equal(plain[v, u], drawn[v, u])
+
+
+def test_top_camera_widens_to_the_flown_path_only_when_needed(paper: Scenario) -> None:
+    from mjsim.assembly import TOP_CAMERA_ASPECT
+    from mjsim.render import FLIGHT_PADDING_M, frame_flight
+
+    model, _ = compile_scene(paper)  # a fresh model: the camera is changed in place
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "top")
+    pos, fovy = model.cam_pos[cam].copy(), float(model.cam_fovy[cam])
+
+    def window() -> tuple[np.ndarray, np.ndarray]:
+        c, e = model.cam_pos[cam, :2], float(model.cam_fovy[cam])
+        half = np.array([e * TOP_CAMERA_ASPECT / 2, e / 2])
+        return c - half, c + half
+
+    old_low, old_high = window()
+    frame_flight(model, paper.formation.array[None])  # the start is inside already
+    np.testing.assert_array_equal(model.cam_pos[cam], pos)
+    assert model.cam_fovy[cam] == fovy
+    far = np.array([[[5.0, old_low[1] - 3.0]] * 4])  # 3 m below the window
+    frame_flight(model, far)
+    low, high = window()
+    assert np.all(low <= old_low + 1e-12) and np.all(high >= old_high - 1e-12)
+    assert low[1] == pytest.approx(old_low[1] - 3.0 - FLIGHT_PADDING_M)
+    assert model.cam_pos[cam, 2] == pos[2]  # height unchanged
