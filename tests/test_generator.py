@@ -202,12 +202,15 @@ def test_cli_option_errors_exit_2_before_any_work(
 
 
 CIRCLE_DIGESTS = {
-    1: "7f011712b45199bbb4626057a0c0a5f8c8acf4fee3fac1cbc7b5679cb0170571",
-    2: "70bc3359319c5f4115cf70a5d40e820bbb4d6595788b7488b11634a62aabe99e",
-    7: "ceba1b37a0d6a6ed33dd52992ff8eab879c85f27468b730d3458446538aac36f",
+    1: "71543e877162240fef6ff6dc42d383157f709b498779cdaf51cea7c6e896fb7a",
+    2: "ef2206b59ce2739e36e27f64acb471e4a60f2742ed4e6629fed2ce82f821d93a",
+    7: "61134bf6614dcf1c8c507a0a687f0c4a14783d52b1943f44f975f186e67c8579",
 }
-"""SHA-256 of the TOMLs of scenarios 0..5 of each seed (paper base, default
-options), concatenated, as the generator wrote them before --obstacle-types."""
+"""SHA-256 of what the generator draws in the TOMLs of scenarios 0..5 of each
+seed (paper base, default options), concatenated: each file up to its
+[guidance] table (name, formation, target, obstacles; the tables after it
+are the base scenario's, and grow with the schema). Computed with the
+generator of commit 2002c08, before --obstacle-types."""
 OPTIONS_DIGEST = "07c649c2e5b3444917147d075b2639cd44e19448c667a0e9adfecf7dfb44bba8"
 """SHA-256 of GeneratorOptions().to_toml() before --obstacle-types (a campaign
 folder's settings: an older circle campaign must still be accepted)."""
@@ -221,7 +224,9 @@ def test_default_circle_scenarios_are_byte_identical_to_before(paper: Scenario, 
     import hashlib
 
     paths = write_scenarios(generate_scenarios(paper, GeneratorOptions(), 6, seed), tmp_path)
-    digest = hashlib.sha256(b"".join(p.read_bytes() for p in paths)).hexdigest()
+    drawn = [p.read_bytes().split(b"\n[guidance]")[0] for p in paths]
+    assert all(b"[[obstacles]]" in d and b"[safety]" not in d for d in drawn)
+    digest = hashlib.sha256(b"".join(drawn)).hexdigest()
     assert digest == CIRCLE_DIGESTS[seed]
     explicit = GeneratorOptions(obstacle_types=("circle",))
     assert [scenario_to_toml(s) for s in generate_scenarios(paper, explicit, 6, seed)] \
