@@ -64,8 +64,11 @@ def physics_bench(scenario: Scenario, flight_kernel: str) -> dict[str, Any]:
     commands), each pair back to back so that both see the same machine
     load. Medians are reported, with every sample.
     """
-    physics_qp = CbfQp(qp_params(scenario, with_safety=True))
     options = PhysicsOptions(record_state=False, flight_kernel=flight_kernel)
+    # The QP run_physics builds for these options (a different one would fly
+    # another trajectory, and the replay check below would fail).
+    physics_qp = CbfQp(qp_params(scenario, options.with_safety, sampled_data=options.with_safety,
+                                 projection_allowance=False))
     recorded = run_physics(scenario, replace(options, record_ctrl=True), qp=physics_qp)
     ctrl = recorded.extra["ctrl"]
     runs, bares, diffs = [], [], []
