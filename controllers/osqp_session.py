@@ -5,7 +5,7 @@ as ``OSQP._solver``. Its ``update`` clips the bounds and refreshes a cache
 for derivatives, and its ``solve`` copies every info field into a new
 namespace; at the size of eq. (19) that wrapper costs about 12 us of a
 ~45 us control step solved by OSQP (measured with osqp 1.1.3, before the
-hot start of CbfQp.solve took most steps off OSQP), more than the
+active-set solvers took most steps off OSQP), more than the
 factorization update. :class:`OsqpSession` therefore calls the
 compiled object's ``update_data_mat`` / ``update_data_vec`` / ``solve``
 directly and reads ``info`` / ``solution`` from it; the same calls the

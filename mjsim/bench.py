@@ -7,8 +7,9 @@
   commands open loop (:func:`replay_seconds`), so both visit the same states.
   With the compiled flight law (numba) the numpy kernel is measured too
   (``numpy_kernel_*``), so the two can be compared in one run.
-* How many QP steps the hot start certified (``*_qp_hot_starts`` of
-  ``*_qp_solves``), in the kinematic run and the recorded physics run.
+* How many QP steps the primary solver (DAQP) left to OSQP
+  (``*_qp_osqp_fallbacks`` of ``*_qp_solves``), in the kinematic run and the
+  recorded physics run.
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ def physics_bench(scenario: Scenario, flight_kernel: str) -> dict[str, Any]:
             [(run - bare) / len(ctrl) * 1e6 for run, bare in zip(runs, bares)])),
         "real_time_factor": float(recorded.t[-1]) / run_median,
         "qp_failures": int(recorded.qp_fallback.sum()),
-        "physics_qp_hot_starts": physics_qp.hot_starts,
+        "physics_qp_osqp_fallbacks": physics_qp.osqp_fallbacks,
         "physics_qp_solves": physics_qp.solves,
     }
 
@@ -114,7 +115,7 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True,
     kinematic = run_kinematic(scenario, qp=kinematic_qp)
     results: dict[str, Any] = {"scenario": scenario.name,
                                "kinematic_run_wall_s": time.perf_counter() - start,
-                               "kinematic_qp_hot_starts": kinematic_qp.hot_starts,
+                               "kinematic_qp_osqp_fallbacks": kinematic_qp.osqp_fallbacks,
                                "kinematic_qp_solves": kinematic_qp.solves}
     results.update(bench_qp(kinematic.p, scenario))
     if physics:

@@ -5,8 +5,9 @@ cvxpy with a ``cp.Parameter`` for every coefficient and bound that changes
 with the state (the problem is DPP, so it is canonicalized once), OSQP as the
 backend with warm starts and tolerances of 1e-7 (``CVXPY_EPS``). A
 cvxpy step is "set every parameter from the state in numpy, then
-``problem.solve``"; a CbfQp step is :meth:`CbfQp.solve` (assembly + OSQP).
-Both are timed side by side on the same states in one process.
+``problem.solve``"; a CbfQp step is :meth:`CbfQp.solve` (assembly + DAQP,
+and again with ``solver="osqp"``: assembly + OSQP). All are timed side by
+side on the same states in one process.
 
 Run: ``python -m mjsim.bench_qp [scenario.toml]`` (prints JSON). cvxpy is a
 test/bench extra and is imported only when needed.
@@ -194,17 +195,20 @@ def violation(qp: CbfQp, p: np.ndarray, u: np.ndarray, slack: np.ndarray) -> flo
     return worst if np.isfinite(worst) else float("inf")
 
 
-def _time_cbf_qp(params: QpParams, states: np.ndarray) -> tuple[np.ndarray, list[float]]:
-    """Per-state wall time of CbfQp.solve [us] (after one untimed set-up solve) and costs."""
-    qp = CbfQp(params)
+def _time_cbf_qp(params: QpParams, states: np.ndarray, solver: str = "daqp"
+                 ) -> tuple[np.ndarray, list[float], np.ndarray]:
+    """Per-state wall time of CbfQp.solve [us] (after one untimed set-up solve),
+    costs and inputs u (T, 4, 2) [m/s]."""
+    qp = CbfQp(params, solver=solver)
     qp.solve(states[0])
-    times, costs = np.empty(len(states)), []
+    times, costs, inputs = np.empty(len(states)), [], np.empty((len(states), 4, 2))
     for k, p in enumerate(states):
         start = time.perf_counter_ns()
         result = qp.solve(p)
         times[k] = (time.perf_counter_ns() - start) * 1e-3
         costs.append(objective(params, result.u, result.slack))
-    return times, costs
+        inputs[k] = result.u
+    return times, costs, inputs
 
 
 def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_STRIDE,
@@ -222,7 +226,10 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
         with_safety: Build the QP with the [safety] margins and vehicle rows.
 
     Returns:
-        JSON-ready dict: ``control_step_median_us`` (CbfQp, every state),
+        JSON-ready dict: ``control_step_median_us`` (CbfQp with DAQP, every
+        state), ``control_step_median_us_osqp`` (CbfQp with OSQP alone,
+        ``solver="osqp"``), ``daqp_speedup_vs_osqp``, the largest |u| and
+        relative objective differences between the two,
         ``cvxpy_step_median_us`` (parameter assembly + ``problem.solve``),
         ``speedup_vs_cvxpy`` (their ratio), the state counts each used,
         ``control_step_median_us_cvxpy_states`` and ``speedup_same_states``
@@ -241,8 +248,9 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         try:
-            ours, _ = _time_cbf_qp(params, states)
-            ours_subset, ours_subset_cost = _time_cbf_qp(params, subset)
+            ours, ours_cost, ours_u = _time_cbf_qp(params, states)
+            osqp_times, osqp_cost, osqp_u = _time_cbf_qp(params, states, solver="osqp")
+            ours_subset, ours_subset_cost, _ = _time_cbf_qp(params, subset)
             cvx = CvxpyQp(params)
             cvx.set_state(subset[0])
             cvx.solve()
@@ -265,6 +273,7 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
     ours_med = float(np.median(ours))
     ours_subset_med = float(np.median(ours_subset))
     theirs_med = float(np.median(theirs))
+    osqp_med = float(np.median(osqp_times))
     return {
         "control_step_median_us": ours_med,
         "cvxpy_step_median_us": theirs_med,
@@ -280,6 +289,11 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
         "cvxpy_not_optimal": int(not_optimal),
         "cvxpy_infeasible": int(infeasible),
         "with_safety": bool(with_safety),
+        "control_step_median_us_osqp": osqp_med,
+        "daqp_speedup_vs_osqp": osqp_med / ours_med,
+        "daqp_vs_osqp_max_abs_u_diff": float(np.max(np.abs(ours_u - osqp_u))),
+        "daqp_vs_osqp_max_rel_objective_diff": float(np.max(
+            np.abs(np.subtract(ours_cost, osqp_cost)) / np.maximum(np.abs(ours_cost), 1e-12))),
     }
 
 

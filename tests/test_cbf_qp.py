@@ -9,14 +9,16 @@ and differentiated numerically along p_dot = u; the rows' u-parts must match.
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import osqp
 import pytest
 
-from controllers.cbf_qp import EDGE_RHS_FLUSH, HOT_START_STATUS, CbfQp, QpParams
+from controllers.cbf_qp import DAQP_STATUS, EDGE_RHS_FLUSH, CbfQp, QpParams
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
 from controllers.osqp_session import OsqpSession, OsqpSolution
+from controllers.qp_solvers import DaqpSolver, QpSolution
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
 from mjsim.runlog import RunLog
@@ -24,6 +26,7 @@ from mjsim.scenario import Scenario
 
 FEAS_TOL = 1e-6  # [row units] the documented acceptance bound, cbf_qp.FEASIBILITY_TOL
 FD_EPS = 1e-5  # [s] central-difference step along p_dot = u
+DATA = Path(__file__).parent / "data"
 PAPER_SQUARE = np.array([[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]])
 
 
@@ -340,47 +343,119 @@ def test_objective_matches_clarabel_on_the_paper_run(paper_log: RunLog, params: 
     assert near_target >= 10
 
 
+def kkt_residuals(qp: CbfQp, p: np.ndarray, x: np.ndarray, y: np.ndarray
+                  ) -> tuple[float, float, float]:
+    """(stationarity, wrong-sign multiplier, complementarity) residuals of (x, y)
+    for the rows at p: |P x + A^T y|, the largest y_r > 0 on a row without an
+    upper bound or < 0 without a lower one, and max |y_r| * slack_r."""
+    rows = qp.constraint_rows(p)
+    prm = qp.params
+    p_diag = np.r_[np.ones(8), 2 * prm.w1, 2 * prm.w2]
+    stationarity = float(np.abs(p_diag * x + rows.A.T @ y).max())
+    ax = rows.A @ x
+    up, lo = np.maximum(y, 0.0), np.maximum(-y, 0.0)
+    wrong = max(float(up[~np.isfinite(rows.upper)].max(initial=0.0)),
+                float(lo[~np.isfinite(rows.lower)].max(initial=0.0)))
+    with np.errstate(invalid="ignore"):
+        comp = np.nan_to_num(up * (rows.upper - ax)) + np.nan_to_num(lo * (ax - rows.lower))
+    return stationarity, wrong, float(np.abs(comp).max())
+
+
 @pytest.mark.parametrize("with_safety", [False, True])
-def test_hot_start_gives_the_optimum_of_every_step(with_safety: bool, paper: Scenario,
-                                                   paper_log: RunLog) -> None:
+def test_daqp_gives_the_optimum_of_every_step(with_safety: bool, paper: Scenario,
+                                              paper_log: RunLog) -> None:
     """Consecutive states of the paper run (with the [safety] rows: of its kinematic
-    twin, 15 s): the previous step's active set, re-solved, certifies nearly every step
-    without OSQP, and what it returns is the optimum: Clarabel's objective to 1e-9 (the
-    hot path is exact to rounding, OSQP to 5e-7) and OSQP's (hot_start=False) to 1e-5."""
+    twin, 15 s): DAQP, warm-started from the last active set, settles every step
+    itself, and what it returns is the optimum: Clarabel's objective to 1e-9 (an
+    active-set solution is exact to rounding) on every 100th state and on every
+    state OSQP alone cannot solve, and OSQP's (solver="osqp", 5e-7 residuals) to
+    1e-5 where OSQP can. Its duals are KKT multipliers of the rows.
+
+    OSQP alone (60 iterations, then 4000 at eps 1e-9, then 4000 on a fresh
+    instance) fails on some states: in the plain run the consecutive states of
+    t = 2.3-2.5 s (degenerate optima; 20 000 ADMM iterations still miss rows by
+    1e-5; the old chain finished those with hand-written active-set steps),
+    with the [safety] rows 46 of the 1501 (measured). So its failures are
+    counted, not excluded."""
     prm = qp_params(paper, with_safety)
     states = (run_kinematic(paper, duration=15.0, with_safety=True).p if with_safety
               else paper_log.p[:1500])
-    hot, osqp_only = CbfQp(prm), CbfQp(prm, hot_start=False)
+    ours, osqp_only = CbfQp(prm), CbfQp(prm, solver="osqp")
     checked = 0
     for k, p in enumerate(states):
-        a, b = hot.solve(p), osqp_only.solve(p)
-        assert not a.fallback and not b.fallback
-        assert violation(hot, p, a.u, a.slack) <= FEAS_TOL
-        f_a, f_b = objective(prm, a.u, a.slack), objective(prm, b.u, b.slack)
-        assert f_a == pytest.approx(f_b, rel=1e-5, abs=1e-10), k
-        if a.status == HOT_START_STATUS and k % 100 == 0:
-            f_ref, _ = clarabel_reference(hot, p)
+        a, b = ours.solve(p), osqp_only.solve(p)
+        assert not a.fallback
+        assert a.status == DAQP_STATUS
+        assert violation(ours, p, a.u, a.slack) <= FEAS_TOL
+        f_a = objective(prm, a.u, a.slack)
+        if not b.fallback:
+            assert f_a == pytest.approx(objective(prm, b.u, b.slack), rel=1e-5, abs=1e-10), k
+        if k % 100 == 0 or b.fallback:
+            f_ref, _ = clarabel_reference(ours, p)
             assert f_a == pytest.approx(f_ref, rel=1e-9, abs=1e-12), k
+            stat, wrong, comp = kkt_residuals(ours, p, np.r_[a.u.ravel(), a.slack], a.y)
+            assert stat <= 1e-9 * (1 + np.abs(a.y).max()) and wrong == 0.0 and comp <= 1e-8
             checked += 1
-    assert hot.hot_starts >= 0.9 * len(states) and osqp_only.hot_starts == 0
+    assert ours.osqp_fallbacks == 0 and ours.failures == 0
+    assert osqp_only.failures <= 0.05 * len(states)
     assert checked >= 10
 
 
-def test_hot_start_that_fails_hands_over_to_osqp(params: QpParams,
-                                                 safety_params: QpParams) -> None:
-    """Unrelated states in a row: a stale working set must not be accepted. Some steps
-    go to OSQP, and every answer equals a cold solver's (hot_start=False, fresh)."""
+def test_paper_states_of_the_previous_solver_chain(paper: Scenario) -> None:
+    """Every 10th state of the paper kinematic run logged at f7bee7a (hot start +
+    OSQP + three hand-written active-set methods; tests/data): DAQP returns the
+    input that chain returned, to 1e-8 m/s (measured: 2e-9 on all 10001 states)."""
+    ref = np.load(DATA / "paper_kinematic_f7bee7a.npz")
+    qp = CbfQp(qp_params(paper, with_safety=False, sampled_data=True))
+    worst = max(float(np.abs(qp.solve(p).u - u).max()) for p, u in zip(ref["p"], ref["u"]))
+    assert worst <= 1e-8
+    assert qp.failures == qp.osqp_fallbacks == 0
+
+
+def test_unrelated_states_in_a_row_give_a_cold_solvers_optimum(params: QpParams,
+                                                               safety_params: QpParams) -> None:
+    """Unrelated states in a row: DAQP starts each from a stale working set; every
+    answer equals a fresh OSQP's objective and meets every row."""
     for prm in (params, safety_params):
         qp = CbfQp(prm)
         states = safe_states(np.random.default_rng(23), prm, 40)
         for p in states:
             result = qp.solve(p)
-            reference = CbfQp(prm, hot_start=False).solve(p)
+            reference = CbfQp(prm, solver="osqp").solve(p)
             assert not result.fallback and not reference.fallback
             assert violation(qp, p, result.u, result.slack) <= FEAS_TOL
             assert objective(prm, result.u, result.slack) == pytest.approx(
                 objective(prm, reference.u, reference.slack), rel=1e-5, abs=1e-10)
-        assert 0 < qp.hot_starts < len(states) - 1
+        assert qp.osqp_fallbacks == 0
+
+
+@pytest.mark.parametrize("which", ["plain", "safety"])
+def test_duals_of_daqp_and_osqp_agree_and_are_kkt_multipliers(
+        which: str, params: QpParams, safety_params: QpParams) -> None:
+    """QpResult.y, aligned with CbfQp.names: P x + A^T y = 0 with the signs of the
+    bounds each row has, for DAQP and for OSQP. The multipliers are unique only when
+    the active rows are linearly independent (with the ring's edge rows and the box
+    rows active together they are not, and the two solvers then pick different
+    valid y); there the two agree."""
+    prm = params if which == "plain" else safety_params
+    daqp_qp, osqp_qp = CbfQp(prm), CbfQp(prm, solver="osqp")
+    unique = 0
+    for p in safe_states(np.random.default_rng(31), prm, 25):
+        a, b = daqp_qp.solve(p), osqp_qp.solve(p)
+        assert not a.fallback and not b.fallback
+        assert a.y.shape == (daqp_qp.num_rows,) == (len(daqp_qp.names),)
+        stat, wrong, comp = kkt_residuals(daqp_qp, p, np.r_[a.u.ravel(), a.slack], a.y)
+        assert stat <= 1e-9 * (1 + np.abs(a.y).max()) and wrong == 0.0 and comp <= 1e-8
+        stat, _, _ = kkt_residuals(osqp_qp, p, np.r_[b.u.ravel(), b.slack], b.y)
+        assert stat <= 1e-4 * (1 + np.abs(b.y).max())
+        rows = daqp_qp.constraint_rows(p)
+        x = np.r_[a.u.ravel(), a.slack]
+        ax = rows.A @ x
+        active = (np.abs(ax - rows.upper) <= 1e-9) | (np.abs(ax - rows.lower) <= 1e-9)
+        if np.linalg.matrix_rank(rows.A[active]) == active.sum():
+            unique += 1
+            np.testing.assert_allclose(a.y, b.y, atol=1e-3 * (1 + np.abs(a.y).max()))
+    assert unique >= 5
 
 
 # ---------------------------------------------------------------- Theorem 4 and fallback
@@ -414,6 +489,10 @@ def fake_solution(status_val: osqp.SolverStatus, status: str, x: np.ndarray,
     return OsqpSolution(int(status_val), status, 25, x, y)
 
 
+def daqp_failure(self, A, lower, upper, lower_changed=True) -> QpSolution:
+    return QpSolution(None, np.full(A.shape[0], np.nan), "cycling (daqp)", 3)
+
+
 @pytest.mark.parametrize("status_val, status, x", [
     (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, "primal infeasible", np.zeros(10)),
     (osqp.SolverStatus.OSQP_SOLVED, "solved", np.full(10, np.nan)),
@@ -421,18 +500,16 @@ def fake_solution(status_val: osqp.SolverStatus, status: str, x: np.ndarray,
 ])
 def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params: QpParams,
                                          status_val, status, x) -> None:
-    qp = CbfQp(params, hot_start=False)  # OSQP on every solve: the path under test
+    qp = CbfQp(params, solver="osqp")  # OSQP on every solve: the path under test
     qp.solve(PAPER_SQUARE)  # a real solve first: OSQP is set up and warm
     before = (qp.failures, qp.refinements, qp.resetups, qp.solves)
     y = np.zeros(qp.num_rows)
     monkeypatch.setattr(OsqpSession, "solve",
                         lambda self, eps=None, max_iter=None: fake_solution(status_val, status, x, y))
-    # The dual active-set method would recover this feasible state (see the next
-    # test); take it out to exercise the fallback itself.
-    monkeypatch.setattr(CbfQp, "_dual_active_set", lambda self: None)
     result = qp.solve(PAPER_SQUARE)
     assert result.fallback
     np.testing.assert_array_equal(result.u, 0.0)
+    assert np.isnan(result.y).all()
     assert (qp.failures, qp.refinements, qp.resetups, qp.solves) == (
         before[0] + 1, before[1] + 1, before[2] + 1, before[3] + 1)
     assert status in result.status and "not certified" in result.status
@@ -443,73 +520,86 @@ def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params
     assert not recovered.fallback and qp.failures == before[0] + 1
 
 
-def test_default_chain_falls_back_when_hot_start_and_osqp_both_fail(
+def test_default_chain_falls_back_when_daqp_and_osqp_both_fail(
         monkeypatch: pytest.MonkeyPatch, params: QpParams) -> None:
-    """With the hot start on (the default), a step it cannot certify goes to OSQP; when
-    OSQP and every certificate fail too, the step is the counted u = 0 fallback. Steps
-    the hot start does certify never see the broken OSQP."""
+    """With DAQP failing on every step, OSQP takes each; when OSQP fails too, each
+    step is the counted u = 0 fallback."""
     qp = CbfQp(params)
     qp.solve(PAPER_SQUARE)
+    monkeypatch.setattr(DaqpSolver, "solve", daqp_failure)
     monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: fake_solution(
         osqp.SolverStatus.OSQP_MAX_ITER_REACHED, "maximum iterations reached",
         np.full(10, np.nan), np.full(qp.num_rows, np.nan)))
-    monkeypatch.setattr(CbfQp, "_dual_active_set", lambda self: None)
-    fallbacks = 0
-    for p in safe_states(np.random.default_rng(29), params, 30):
-        before = qp.failures
+    states = safe_states(np.random.default_rng(29), params, 10)
+    for p in states:
         result = qp.solve(p)
-        if result.status == HOT_START_STATUS:
-            assert not result.fallback and qp.failures == before
-            assert violation(qp, p, result.u, result.slack) <= FEAS_TOL
-        else:
-            assert result.fallback and qp.failures == before + 1
-            np.testing.assert_array_equal(result.u, 0.0)
-            assert "not certified" in result.status
-            fallbacks += 1
-    assert fallbacks >= 1 and qp.failures == fallbacks  # 2 of these 30 states
+        assert result.fallback
+        np.testing.assert_array_equal(result.u, 0.0)
+        assert result.status == "maximum iterations reached (not certified)"
+    assert qp.failures == qp.osqp_fallbacks == len(states)
 
 
-@pytest.mark.parametrize("status_val, status", [
-    (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, "primal infeasible"),
-    (osqp.SolverStatus.OSQP_NON_CVX, "problem non convex"),
-])
-def test_unusable_osqp_verdict_is_recovered_by_the_dual_method(
-        monkeypatch: pytest.MonkeyPatch, params: QpParams, status_val, status) -> None:
-    """A wrong OSQP verdict on a feasible state is not a fallback: the dual active-set
-    method needs no iterate and returns Clarabel's optimum."""
-    qp = CbfQp(params, hot_start=False)
+def test_daqp_failure_is_recovered_by_osqp(monkeypatch: pytest.MonkeyPatch,
+                                           params: QpParams) -> None:
+    """A step DAQP does not settle goes to OSQP: not a fallback, Clarabel's optimum
+    (to OSQP's 5e-7 residuals), counted in osqp_fallbacks; the next step is DAQP's."""
+    qp = CbfQp(params)
     qp.solve(PAPER_SQUARE)
-    y = np.zeros(qp.num_rows)
-    monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None:
-                        fake_solution(status_val, status, np.zeros(10), y))
-    result = qp.solve(PAPER_SQUARE)
-    assert not result.fallback and qp.failures == 0
+    with monkeypatch.context() as mp:
+        mp.setattr(DaqpSolver, "solve", daqp_failure)
+        result = qp.solve(PAPER_SQUARE)
+    assert not result.fallback and qp.failures == 0 and qp.osqp_fallbacks == 1
+    assert result.status == "solved"
     f_ref, _ = clarabel_reference(qp, PAPER_SQUARE)
-    assert objective(params, result.u, result.slack) == pytest.approx(f_ref, rel=1e-7)
+    assert objective(params, result.u, result.slack) == pytest.approx(f_ref, rel=1e-5)
     assert violation(qp, PAPER_SQUARE, result.u, result.slack) <= FEAS_TOL
+    assert qp.solve(PAPER_SQUARE).status == DAQP_STATUS
 
 
+class _GarbageModel:
+    """Stands in for DAQP's workspace: reports success with a point that violates rows."""
+
+    def __init__(self, m: int) -> None:
+        self.m = m
+
+    def update(self, **_) -> int:
+        return 0
+
+    def solve(self):
+        x = np.r_[np.full(8, 5.0), -1.0, -1.0]
+        return x, 0.0, 1, {"lam": np.zeros(self.m), "iterations": 1}
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
 def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.MonkeyPatch,
-                                                            params: QpParams) -> None:
-    """OSQP says "solved" but x violates the rows: the result is either the fallback or a
-    point that meets every row (the polish step may recover one); never the garbage."""
-    qp = CbfQp(params, hot_start=False)
+                                                            params: QpParams, solver: str) -> None:
+    """The solver says "solved" but x violates the rows: the result is either the
+    fallback or a point that meets every row (another solve may recover one); never
+    the garbage."""
+    qp = CbfQp(params, solver=solver)
     qp.solve(PAPER_SQUARE)
-    garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
-    monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: fake_solution(
-        osqp.SolverStatus.OSQP_SOLVED, "solved", garbage, np.zeros(qp.num_rows)))
+    if solver == "daqp":
+        qp._primary._model = _GarbageModel(qp.num_rows)
+    else:
+        garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
+        monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None:
+                            fake_solution(osqp.SolverStatus.OSQP_SOLVED, "solved", garbage,
+                                          np.zeros(qp.num_rows)))
     result = qp.solve(PAPER_SQUARE)
     if result.fallback:
         np.testing.assert_array_equal(result.u, 0.0)
     else:
         assert violation(qp, PAPER_SQUARE, result.u, result.slack) <= FEAS_TOL
         assert not np.allclose(result.u, 5.0)
+    if solver == "daqp":
+        assert not result.fallback and qp.osqp_fallbacks == 1
 
 
 def test_refinement_recovers_a_single_failed_solve(monkeypatch: pytest.MonkeyPatch,
                                                    params: QpParams) -> None:
-    qp = CbfQp(params, hot_start=False)
+    qp = CbfQp(params, solver="osqp")
     qp.solve(PAPER_SQUARE)
+    before = qp.refinements  # the cold first solve may need one itself
     real_solve = OsqpSession.solve
     calls = {"n": 0}
 
@@ -522,7 +612,7 @@ def test_refinement_recovers_a_single_failed_solve(monkeypatch: pytest.MonkeyPat
 
     monkeypatch.setattr(OsqpSession, "solve", fail_once)
     result = qp.solve(PAPER_SQUARE)
-    assert not result.fallback and qp.failures == 0 and qp.refinements == 1
+    assert not result.fallback and qp.failures == 0 and qp.refinements == before + 1
     assert violation(qp, PAPER_SQUARE, result.u, result.slack) <= FEAS_TOL
 
 
@@ -565,24 +655,25 @@ def test_lean_osqp_path_matches_public_api(which: str, paper_log: RunLog, params
     prm = params if which == "plain" else safety_params
     states = paper_log.p[::25] if which == "plain" else safe_states(
         np.random.default_rng(11), prm, 60)
-    lean = CbfQp(prm, hot_start=False)
-    public = CbfQp(prm, use_public_api=True, hot_start=False)
+    lean = CbfQp(prm, solver="osqp")
+    public = CbfQp(prm, solver="osqp", use_public_api=True)
     for p in states:
         a, b = lean.solve(p), public.solve(p)
         np.testing.assert_array_equal(a.u, b.u)
         np.testing.assert_array_equal(a.slack, b.slack)
         assert (a.iterations, a.status) == (b.iterations, b.status)
-    assert lean._solver is not None and not lean._solver.uses_public_api
-    assert public._solver is not None and public._solver.uses_public_api
+    assert lean._osqp.session is not None and not lean._osqp.session.uses_public_api
+    assert public._osqp.session is not None and public._osqp.session.uses_public_api
 
 
 @pytest.mark.parametrize("first", [False, True])
-@pytest.mark.parametrize("use_public_api", [False, True])
-def test_non_finite_state_falls_back_and_recovers(params: QpParams, first: bool,
+@pytest.mark.parametrize("solver, use_public_api", [("daqp", False), ("osqp", False),
+                                                    ("osqp", True)])
+def test_non_finite_state_falls_back_and_recovers(params: QpParams, first: bool, solver: str,
                                                   use_public_api: bool) -> None:
     """A NaN state is a counted fallback, never an exception or a re-solve of the
-    previous problem: first call or later, through either OSQP path."""
-    qp = CbfQp(params, use_public_api=use_public_api)
+    previous problem: first call or later, DAQP or either OSQP path."""
+    qp = CbfQp(params, solver=solver, use_public_api=use_public_api)
     good = None if first else qp.solve(PAPER_SQUARE)
     bad = PAPER_SQUARE.copy()
     bad[0, 0] = np.nan
@@ -596,20 +687,29 @@ def test_non_finite_state_falls_back_and_recovers(params: QpParams, first: bool,
         np.testing.assert_allclose(again.u, good.u, atol=1e-6)
 
 
-def test_repeated_state_with_nonzero_edge_rhs_is_never_rejected(params: QpParams) -> None:
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_repeated_state_with_nonzero_edge_rhs_is_never_rejected(params: QpParams,
+                                                                solver: str) -> None:
     """Re-solving one state whose edge rows have unchanged, non-zero right-hand sides
     (a measured ring, |p_ij| - d ~ 1e-5 m) sends l with u every time: a u-only update
-    was rejected by OSQP's bound check on ~9 % of such repeats."""
+    was rejected by OSQP's bound check on ~9 % of such repeats. DAQP solves every
+    repeat to the same u. OSQP alone does not converge on these states at all (the
+    square with every u_x on the box: a degenerate optimum, see
+    test_daqp_gives_the_optimum_of_every_step), so for it only the update path is
+    checked: no repeat is rejected."""
     rng = np.random.default_rng(12)
-    qp = CbfQp(params, hot_start=False)
+    qp = CbfQp(params, solver=solver)
     for _ in range(40):
         p = PAPER_SQUARE + 1e-5 * rng.normal(size=(4, 2))
         first = qp.solve(p)
         for _ in range(5):
             again = qp.solve(p)
-            assert not again.fallback, again.status
-            np.testing.assert_allclose(again.u, first.u, atol=1e-6)
-    assert qp.failures == 0
+            assert "update rejected" not in again.status
+            if solver == "daqp":
+                assert not again.fallback, again.status
+                np.testing.assert_allclose(again.u, first.u, atol=1e-9)
+    if solver == "daqp":
+        assert qp.failures == 0
 
 
 # ---------------------------------------------------------------- row families

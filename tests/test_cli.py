@@ -126,10 +126,10 @@ class _FailingSolver:
 
 def test_injected_solver_failure_is_counted_logged_and_falls_back(tmp_path: Path) -> None:
     scenario = load_scenario().with_overrides(**{"sim.duration": 0.5})
-    qp = CbfQp(qp_params(scenario, with_safety=False), hot_start=False)  # OSQP every step
+    qp = CbfQp(qp_params(scenario, with_safety=False), solver="osqp")  # OSQP every step
     qp.solve(scenario.formation.array)  # create the OSQP instance
-    qp._solver = _FailingSolver(qp._solver)
-    qp._setup = lambda: None  # keep the broken solver through the recovery steps
+    qp._osqp.session = _FailingSolver(qp._osqp.session)
+    qp._osqp.setup = lambda A, lower, upper: None  # keep it broken through the recovery steps
     log = run_kinematic(scenario, qp=qp)
     metrics = compute_metrics(log, scenario)
     # Every sample of the run failed; the warm-up solve before the swap did not.
