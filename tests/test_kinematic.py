@@ -152,7 +152,7 @@ class FlakyQp(CbfQp):
     """CbfQp whose OSQP reports "primal infeasible", unrecoverably, on the given steps."""
 
     def __init__(self, params, fail_steps: set[int]) -> None:
-        super().__init__(params, hot_start=False)  # OSQP on every step: where it fails
+        super().__init__(params, solver="osqp")  # OSQP on every step: where it fails
         self.fail_steps, self.step = fail_steps, 0
 
     def solve(self, p: np.ndarray):
@@ -163,9 +163,6 @@ class FlakyQp(CbfQp):
                               1, np.zeros(10), np.zeros(self.num_rows))
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: failed)
-            # The dual active-set method would recover the feasible state; the point
-            # here is how the runner reports a failure that nothing recovers.
-            mp.setattr(CbfQp, "_dual_active_set", lambda self: None)
             return super().solve(p)
 
 
@@ -329,14 +326,16 @@ def test_random_scenarios_stay_safe_and_report_fallbacks(mapping: dict[str, Any]
         assert clear.min() >= -BARRIER_TOL
 
 
-def test_fallback_1_is_certified_on_the_osqp_path() -> None:
-    """FALLBACK_1 was an OSQP + certification regression; with the hot start on, that
-    step no longer reaches OSQP, so the regression is also run with OSQP on every step."""
+def test_fallback_1_is_solved_by_daqp_on_every_step() -> None:
+    """FALLBACK_1 was a regression of the OSQP path's certification (hand-written
+    active-set steps, deleted with DAQP as the primary solver; OSQP alone fails
+    on most of its steps, which are degenerate). DAQP solves every step itself:
+    no fallback, no step handed to OSQP, the barriers held."""
     mapping = {**FALLBACK_1, "guidance": {**FALLBACK_1["guidance"], "control_rate": PROPERTY_RATE}}
     s = parse_scenario(mapping)
-    qp = CbfQp(qp_params(s, with_safety=False), hot_start=False)
+    qp = CbfQp(qp_params(s, with_safety=False))
     log = run_kinematic(s, duration=PROPERTY_DURATION, qp=qp)
-    assert qp.failures == log.qp_failures == 0 and qp.hot_starts == 0
+    assert qp.failures == log.qp_failures == 0 and qp.osqp_fallbacks == 0
     assert log.h_obstacle.min() >= -BARRIER_TOL
 
 
@@ -358,3 +357,45 @@ def test_zero_order_hold_at_100hz_leaks_where_500hz_does_not(mapping: dict[str, 
         leaks[rate] = float(log.h_obstacle.min())
     assert leaks[100.0] < -1e-3
     assert leaks[PROPERTY_RATE] >= -BARRIER_TOL
+
+
+# ---------------------------------------------------------------- against the previous solver chain
+
+REFERENCE = Path(__file__).parent / "data" / "paper_kinematic_f7bee7a.npz"
+"""Every 10th sample (p, u) of the paper run's 100 s kinematic log, produced at
+commit f7bee7a (hot start + OSQP + hand-written active-set methods, numpy
+assembly and projection)."""
+
+SENSITIVE_FROM = 2.3
+"""[s] From here the paper run's closed loop amplifies a perturbation about
+tenfold every three control steps for a while (u_y of the ring flips between
+steps with u_x on the box): test_paper_run_amplifies_a_1e13_perturbation."""
+
+
+def test_paper_run_amplifies_a_1e13_perturbation(paper: Scenario) -> None:
+    """Why the run below is compared with tolerances: moving one UAV by 1e-13 m at
+    t = 0 leaves the trajectory equal to ~1e-13 m until SENSITIVE_FROM, then grows
+    by seven orders of magnitude, past 1e-6 m, by t = 3 s (measured: 8e-7 m at
+    t = 2.6 s; with the previous solver chain 3e-4 m at t = 2.6 s)."""
+    a = run_kinematic(paper, duration=3.0)
+    moved = np.array(paper.formation.positions, dtype=float)
+    moved[0, 0] += 1e-13
+    b = run_kinematic(paper.with_overrides(**{"formation.positions": moved.tolist()}),
+                      duration=3.0)
+    diff = np.abs(a.p - b.p).max(axis=(1, 2))
+    assert diff[a.t < SENSITIVE_FROM].max() <= 1e-11
+    assert diff.max() >= 1e-6
+
+
+def test_paper_run_matches_the_previous_solver_chain(paper_log: RunLog) -> None:
+    """The paper run today against the log of f7bee7a: equal to 1e-9 m before
+    SENSITIVE_FROM, the final positions to 1e-4 m (measured 3.9e-5 m: the
+    perturbation left by the transient, which both runs then carry to the target),
+    every sample to 2e-2 m (measured 7e-3 m, in the transient)."""
+    ref = np.load(REFERENCE)
+    p = paper_log.p[ref["step"]]
+    t = paper_log.t[ref["step"]]
+    diff = np.abs(p - ref["p"]).max(axis=(1, 2))
+    assert diff[t < SENSITIVE_FROM].max() <= 1e-9
+    assert np.abs(paper_log.p[-1] - ref["p_final"]).max() <= 1e-4
+    assert diff.max() <= 2e-2
