@@ -164,10 +164,6 @@ def shape_barrier(d13, delta_min: float, delta_max: float):
     return (d13 - delta_min) * (delta_max - d13)
 
 
-_JAC_ROWS = np.repeat(np.arange(4), 4)
-_JAC_COLS = np.array([[2 * i, 2 * i + 1, 2 * j, 2 * j + 1] for i, j in EDGES]).ravel()
-
-
 def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
     """Nearest (to first order) positions with all four edge lengths d.
 
@@ -178,17 +174,73 @@ def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
     holds exactly; the runners use this to put the ring back on the
     edge-length manifold.
 
+    Written in Python floats (the runners call it once per control step, and
+    at this size a numpy call costs more than the arithmetic): row r of J
+    is the edge r = (r, r + 1) with unit vector n_r = unit(p_r - p_(r+1)),
+    +n_r on UAV r and -n_r on UAV r + 1 (indices mod 4), so
+    J J^T = 2 I - C, C_(r, r+1) = C_(r+1, r) = <n_r, n_(r+1)> (cyclic), and
+    J^T lam moves UAV v by n_v lam_v - n_(v-1) lam_(v-1). The 4 x 4 system
+    is solved by Gaussian elimination without pivoting (J J^T is symmetric
+    positive definite for a non-degenerate ring; diagonal 2), unrolled
+    over its zero pattern.
+
     Args:
         p: (4, 2) [m]. d: edge length [m]. iterations: Gauss-Newton steps.
     Returns:
-        Projected positions, (4, 2) [m].
+        Projected positions, (4, 2) [m]; all NaN for a degenerate ring (a
+        zero-length edge, or J J^T singular), as for a non-finite input.
     """
-    q = p.copy()
-    jac = np.zeros((4, 8))
+    try:
+        return _project_edges(p, d, iterations)
+    except ZeroDivisionError:
+        return np.full((4, 2), np.nan)
+
+
+def _project_edges(p: np.ndarray, d: float, iterations: int) -> np.ndarray:
+    """:func:`project_edges`; raises ZeroDivisionError on a degenerate ring."""
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = p.tolist()
+    sqrt = math.sqrt
     for _ in range(iterations):
-        e = q[EDGES[:, 0]] - q[EDGES[:, 1]]
-        length = np.sqrt((e * e).sum(axis=1))
-        e_hat = e / length[:, None]
-        jac[_JAC_ROWS, _JAC_COLS] = np.concatenate((e_hat, -e_hat), axis=1).ravel()
-        q -= (jac.T @ np.linalg.solve(jac @ jac.T, length - d)).reshape(4, 2)
-    return q
+        # Edges r = (r, r + 1): unit vectors n_r and residuals c_r = |p_r,r+1| - d.
+        ex, ey = x0 - x1, y0 - y1
+        n = sqrt(ex * ex + ey * ey)
+        ax0, ay0, c0 = ex / n, ey / n, n - d
+        ex, ey = x1 - x2, y1 - y2
+        n = sqrt(ex * ex + ey * ey)
+        ax1, ay1, c1 = ex / n, ey / n, n - d
+        ex, ey = x2 - x3, y2 - y3
+        n = sqrt(ex * ex + ey * ey)
+        ax2, ay2, c2 = ex / n, ey / n, n - d
+        ex, ey = x3 - x0, y3 - y0
+        n = sqrt(ex * ex + ey * ey)
+        ax3, ay3, c3 = ex / n, ey / n, n - d
+        # J J^T = [[2, m01, 0, m30], [m01, 2, m12, 0], [0, m12, 2, m23], [m30, 0, m23, 2]].
+        m01 = -(ax0 * ax1 + ay0 * ay1)
+        m12 = -(ax1 * ax2 + ay1 * ay2)
+        m23 = -(ax2 * ax3 + ay2 * ay3)
+        m30 = -(ax3 * ax0 + ay3 * ay0)
+        # Elimination of column 0 (rows 1 and 3; row 2 has a zero there).
+        f1, f3 = 0.5 * m01, 0.5 * m30
+        a11, a13, b1 = 2.0 - f1 * m01, -f1 * m30, c1 - f1 * c0
+        a31, a33, b3 = -f3 * m01, 2.0 - f3 * m30, c3 - f3 * c0
+        # Column 1 (rows 2 and 3).
+        f2, g3 = m12 / a11, a31 / a11
+        a22, a23, b2 = 2.0 - f2 * m12, m23 - f2 * a13, c2 - f2 * b1
+        a32, a33, b3 = m23 - g3 * m12, a33 - g3 * a13, b3 - g3 * b1
+        # Column 2 (row 3), then back substitution: lam = (J J^T)^-1 c.
+        h3 = a32 / a22
+        a33, b3 = a33 - h3 * a23, b3 - h3 * b2
+        l3 = b3 / a33
+        l2 = (b2 - a23 * l3) / a22
+        l1 = (b1 - m12 * l2 - a13 * l3) / a11
+        l0 = (c0 - m01 * l1 - m30 * l3) * 0.5
+        # p -= J^T lam: UAV v moves by n_v lam_v - n_(v-1) lam_(v-1).
+        x0 -= ax0 * l0 - ax3 * l3
+        y0 -= ay0 * l0 - ay3 * l3
+        x1 -= ax1 * l1 - ax0 * l0
+        y1 -= ay1 * l1 - ay0 * l0
+        x2 -= ax2 * l2 - ax1 * l1
+        y2 -= ay2 * l2 - ay1 * l1
+        x3 -= ax3 * l3 - ax2 * l2
+        y3 -= ay3 * l3 - ay2 * l2
+    return np.array([[x0, y0], [x1, y1], [x2, y2], [x3, y3]])
