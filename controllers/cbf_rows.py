@@ -36,7 +36,7 @@ from controllers.convex import (
     ring_contact_floats,
     vehicle_contact_floats,
 )
-from controllers.geometry import EDGES, closest_boundary_point, shape_barrier
+from controllers.geometry import EDGES, shape_barrier
 from controllers.sampled_data import ZohBounds
 
 EDGE_RHS_FLUSH = 1e-12
@@ -275,13 +275,33 @@ class DiscObstacleRows(RowFamily):
         self.h: list[float] = []
 
     def fill(self, ring, vals, upper, relaxed):
+        # closest_boundary_point and ZohBounds.rotation_margin inlined, min/max
+        # as comparisons (same operands in the same order, so bit for bit the
+        # same floats, NaN included): this loop is most of the assembly's cost.
         gamma, kappa, u_max, zoh, edges = self.gamma, self.kappa, self.u_max, self.zoh, ring.edges
         e_p = ring.projection_allowance
-        sqrt = math.sqrt
+        sqrt, inf = math.sqrt, math.inf
+        if zoh is not None:
+            period = zoh.period
+            tt, ww = period * period, zoh.edge_rate * zoh.edge_rate
+            tv, wv = period * zoh.vertex_speed, zoh.edge_rate * zoh.vertex_speed
         lam: list[float] = []
         hs: list[float] = []
+        first_x, first_y = edges[0][0], edges[0][1]
         for ox, oy, radius in self.obstacles:
-            best, best_r, best_t, best_x, best_y = closest_boundary_point(edges, ox, oy)
+            best, best_r, best_t, best_x, best_y = inf, 0, 0.0, first_x, first_y
+            r = 0
+            for xi, yi, ex, ey, n2 in edges:
+                t = ((ox - xi) * ex + (oy - yi) * ey) / -n2
+                if t < 0.0:
+                    t = 0.0
+                elif 1.0 < t:
+                    t = 1.0
+                px, py = xi - t * ex, yi - t * ey
+                dist2 = (px - ox) * (px - ox) + (py - oy) * (py - oy)
+                if dist2 < best:
+                    best, best_r, best_t, best_x, best_y = dist2, r, t, px, py
+                r += 1
             w = [0.0, 0.0, 0.0, 0.0]
             i, j = _EDGE_PAIRS[best_r]
             w[i] = 1.0 - best_t
@@ -292,14 +312,21 @@ class DiscObstacleRows(RowFamily):
             lam += (best_x, best_y, h)
             hs.append(h)
             nx, ny = (best_x - ox) / dist, (best_y - oy) / dist
-            vals += (-w[0] * nx, -w[0] * ny, -w[1] * nx, -w[1] * ny,
-                     -w[2] * nx, -w[2] * ny, -w[3] * nx, -w[3] * ny)
+            w0, w1, w2, w3 = w
+            vals += (-w0 * nx, -w0 * ny, -w1 * nx, -w1 * ny,
+                     -w2 * nx, -w2 * ny, -w3 * nx, -w3 * ny)
             # The weights sum to 1, so |A_r|_1 = |nx| + |ny|.
-            bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
+            bound = gamma * h ** 3 + kappa * h
+            cap = ((nx if nx >= 0.0 else -nx) + (ny if ny >= 0.0 else -ny)) * u_max + 1.0
+            if cap < bound:
+                bound = cap
             if zoh is not None:  # _sampled, inlined (the paper's hot loop)
-                sampled = (max(h, 0.0) - zoh.rotation_margin(dist) - e_p) / zoh.period
-                relaxed.append(min(bound, max(sampled, 0.0)))
-                bound = min(bound, sampled)
+                margin = tt * (ww * (dist + tv) * 0.5 + wv)
+                sampled = ((0.0 if 0.0 > h else h) - margin - e_p) / period
+                floor = 0.0 if 0.0 > sampled else sampled
+                relaxed.append(floor if floor < bound else bound)
+                if sampled < bound:
+                    bound = sampled
             upper.append(bound)
         self.block, self.h = lam, hs
 
