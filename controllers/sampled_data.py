@@ -177,6 +177,85 @@ def safe_input_scale(p: np.ndarray, u: np.ndarray, period: float, centers: np.nd
     """
     if centers.shape[0] == 0 and not polygons:
         return 1.0
+    if not polygons:
+        return _safe_input_scale_discs(p, u, period, centers, radii, vehicle_radius, projection)
+    return _safe_input_scale_numpy(p, u, period, centers, radii, vehicle_radius, projection,
+                                   polygons)
+
+
+def _safe_input_scale_discs(p: np.ndarray, u: np.ndarray, period: float, centers: np.ndarray,
+                            radii: np.ndarray, vehicle_radius: float,
+                            projection: bool) -> float:
+    """:func:`safe_input_scale` without convex obstacles, in Python floats
+    (the kinematic runner calls it on most steps near obstacles, where a
+    numpy call costs more than the arithmetic). The same bounds, term for
+    term, as :func:`_safe_input_scale_numpy`; equal to it to rounding
+    (tests/test_sampled_data.py)."""
+    T = period
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = p.tolist()
+    (a0, b0), (a1, b1), (a2, b2), (a3, b3) = u.tolist()
+    xs, ys, uxs, uys = (x0, x1, x2, x3), (y0, y1, y2, y3), (a0, a1, a2, a3), (b0, b1, b2, b3)
+    sqrt = math.sqrt
+    V = sqrt(max(a0 * a0 + b0 * b0, a1 * a1 + b1 * b1, a2 * a2 + b2 * b2, a3 * a3 + b3 * b3))
+    if V == 0.0:
+        return 1.0
+    # Edges (i, i + 1): e = p_j - p_i, du = u_j - u_i.
+    edges = []
+    omega = sigma = rel_max = total = 0.0
+    for i in range(4):
+        j = (i + 1) % 4
+        ex, ey = xs[j] - xs[i], ys[j] - ys[i]
+        dux, duy = uxs[j] - uxs[i], uys[j] - uys[i]
+        length = sqrt(ex * ex + ey * ey)
+        rel = sqrt(dux * dux + duy * duy)
+        omega = max(omega, rel / max(length - T * rel, 1e-9))
+        sigma = max(sigma, abs(ex * dux + ey * duy) / length)
+        rel_max = max(rel_max, rel)
+        total += length
+        edges.append((xs[i], ys[i], ex, ey, length * length, i, j))
+    d = total / 4.0
+    if projection:
+        gain = projection_allowance(1.0, d, 1.0, sqrt((x0 - x2) ** 2 + (y0 - y2) ** 2)) \
+            / (1.0 / (2.0 * d))
+        e_lin, e_quad = gain * T * sigma, gain * T * T * rel_max ** 2 / (2.0 * d)
+    else:
+        e_lin = e_quad = 0.0
+    alpha = 1.0
+    rotation = omega * omega * 0.5
+    obstacles = list(zip(centers.reshape(-1, 2).tolist(), radii.tolist()))
+    for (cx, cy), radius in obstacles:  # lambda*-rows
+        best, bt, bx, by, bi, bj = math.inf, 0.0, math.nan, math.nan, 0, 1
+        for ax, ay, ex, ey, n2, i, j in edges:
+            acx, acy = cx - ax, cy - ay
+            t = (acx * ex + acy * ey) / n2
+            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+            ox, oy = t * ex - acx, t * ey - acy  # closest point minus centre
+            dist2 = ox * ox + oy * oy
+            if dist2 < best:
+                best, bt, bx, by, bi, bj = dist2, t, ox, oy, i, j
+        r = sqrt(best)
+        scale = max(r, 1e-12)
+        s = (bx * ((1.0 - bt) * uxs[bi] + bt * uxs[bj])
+             + by * ((1.0 - bt) * uys[bi] + bt * uys[bj])) / scale
+        a = T * T * (rotation * (r + T * V) + omega * V) + e_quad
+        alpha = min(alpha, _largest_scale(r - radius, T * s - e_lin, a))
+    if vehicle_radius > 0.0:
+        for (cx, cy), radius in obstacles:
+            clear = radius + vehicle_radius
+            for k in range(4):
+                ox, oy = xs[k] - cx, ys[k] - cy
+                dist = sqrt(ox * ox + oy * oy)
+                s_v = (ox * uxs[k] + oy * uys[k]) / max(dist, 1e-12)
+                alpha = min(alpha, _largest_scale(dist - clear, T * s_v - e_lin, e_quad))
+    return alpha
+
+
+def _safe_input_scale_numpy(p: np.ndarray, u: np.ndarray, period: float, centers: np.ndarray,
+                            radii: np.ndarray, vehicle_radius: float, projection: bool,
+                            polygons: tuple[ConvexObstacle, ...]) -> float:
+    """:func:`safe_input_scale` in numpy, with or without convex obstacles."""
+    if centers.shape[0] == 0 and not polygons:
+        return 1.0
     T = period
     speeds = np.sqrt((u * u).sum(axis=1))
     V = float(speeds.max())

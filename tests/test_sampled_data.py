@@ -20,6 +20,7 @@ from controllers.geometry import project_edges
 from controllers.sampled_data import (
     ZohBounds,
     _largest_scale,
+    _safe_input_scale_numpy,
     safe_input_scale,
     swept_clearance,
 )
@@ -257,6 +258,29 @@ def test_certified_scale_keeps_every_barrier(seed, h0) -> None:
     if alpha > 0:
         projected = project_edges(p + T * alpha * u, D)
         assert _clearance([tuple(x) for x in projected], center, radius) >= floor - 1e-9
+
+
+@pytest.mark.parametrize("vehicle_radius", [0.0, 0.17])
+@pytest.mark.parametrize("projection", [False, True])
+def test_float_certificate_equals_the_numpy_one(vehicle_radius: float, projection: bool) -> None:
+    """Without convex obstacles safe_input_scale runs in Python floats; the numpy
+    version (which also takes polygons) gives the same alpha to rounding, on
+    states near one of three discs with inputs anywhere in the box, most of them
+    scaled (alpha < 1)."""
+    rng = np.random.default_rng(41)
+    scaled = 0
+    for _ in range(300):
+        p, center, radius = _states_near_obstacle(rng, rng.uniform(-0.02, 0.01))
+        centers = np.vstack([center, center + rng.uniform(2.0, 4.0, 2),
+                             center - rng.uniform(0.5, 2.0, 2)])
+        radii = np.array([radius, 0.4, 0.3])
+        u = rng.uniform(-U_MAX, U_MAX, (4, 2))
+        alpha = safe_input_scale(p, u, T, centers, radii, vehicle_radius, projection=projection)
+        reference = _safe_input_scale_numpy(p, u, T, centers, radii, vehicle_radius,
+                                            projection, ())
+        assert alpha == pytest.approx(reference, rel=1e-12, abs=1e-14)
+        scaled += reference < 1.0
+    assert scaled >= 100
 
 
 def test_certified_scale_is_one_far_from_obstacles() -> None:
