@@ -369,11 +369,13 @@ class VehicleDiscRows(RowFamily):
         self.h: list[float] = [math.inf] * self.num_rows
 
     def fill(self, ring, vals, upper, relaxed):
+        # min/max/abs as comparisons on the same operands (bit for bit the
+        # same floats, NaN included), as in DiscObstacleRows.fill.
         gamma, kappa, u_max, zoh = self.gamma, self.kappa, self.u_max, self.zoh
         xs, ys, sqrt = ring.xs, ring.ys, math.sqrt
         e_p = ring.projection_allowance
-        hs = self.h
-        row = 0
+        period = zoh.period if zoh is not None else 0.0
+        hs = []
         for ox, oy, clear in self.obstacles:
             for k in range(4):
                 dx, dy = xs[k] - ox, ys[k] - oy
@@ -381,14 +383,19 @@ class VehicleDiscRows(RowFamily):
                 nx, ny = dx / dist, dy / dist
                 vals += (-nx, -ny)
                 h = dist - clear
-                hs[row] = h
-                row += 1
-                bound = min(gamma * h ** 3 + kappa * h, (abs(nx) + abs(ny)) * u_max + 1.0)
+                hs.append(h)
+                bound = gamma * h ** 3 + kappa * h
+                cap = ((nx if nx >= 0.0 else -nx) + (ny if ny >= 0.0 else -ny)) * u_max + 1.0
+                if cap < bound:
+                    bound = cap
                 if zoh is not None:  # _sampled, inlined
-                    sampled = (max(h, 0.0) - e_p) / zoh.period
-                    relaxed.append(min(bound, max(sampled, 0.0)))
-                    bound = min(bound, sampled)
+                    sampled = ((0.0 if 0.0 > h else h) - e_p) / period
+                    floor = 0.0 if 0.0 > sampled else sampled
+                    relaxed.append(floor if floor < bound else bound)
+                    if sampled < bound:
+                        bound = sampled
                 upper.append(bound)
+        self.h = hs
 
     def differentiated(self, p):
         centers = self.centers

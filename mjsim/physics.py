@@ -211,7 +211,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     # started from, so a period's substeps see its states 0 .. substeps - 1.
     step_xy = np.zeros((max(samples - 1, 0), substeps, 4, 2))
     site_xpos = data.site_xpos
-    hardpoint_sites = np.asarray(ids.hardpoint_sites)
+    hardpoint_sites = _as_slice(np.asarray(ids.hardpoint_sites))  # a view per step, not a copy
     vel_log = np.zeros((samples, 4, 3))
     qpos_log = np.zeros((samples if options.record_state else 0, model.nq))
     ctrl_log = np.zeros(((samples - 1) * substeps if options.record_ctrl else 0, model.nu))
@@ -358,6 +358,18 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         h_shape=h_shape[:n], lambda_point=lam[:n], slack=slack[:n], qp_fallback=fallback[:n],
         extra=extra, events=events, wall_time_s=wall,
     )
+
+
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """``index`` as an equivalent slice when it is an increasing arithmetic
+    progression (the hardpoint sites are), else unchanged: basic indexing of
+    site_xpos makes a view, fancy indexing a new array (about 3x the cost at
+    every physics step)."""
+    step = int(index[1] - index[0]) if index.size > 1 else 1
+    if index.size and step > 0 and np.array_equal(
+            index, np.arange(index[0], index[0] + step * index.size, step)):
+        return slice(int(index[0]), int(index[0]) + step * (index.size - 1) + 1, step)
+    return index
 
 
 def _step_clearance(step_xy: np.ndarray, final_xy: np.ndarray, scenario: Scenario) -> np.ndarray:

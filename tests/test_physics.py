@@ -490,3 +490,16 @@ def test_paper_short_run_flight_metrics_meet_their_bounds(paper_short_run) -> No
     assert 0.0 < metrics["rotor_saturation_fraction"] <= SATURATION_BOUND
     assert min(metrics["hardpoint_clearance_min_m"]) >= ROTOR_REACH_AT_TILT_LIMIT_M
     assert len(metrics["hardpoint_clearance_min_m"]) == len(scenario.obstacles)
+
+
+def test_site_index_as_slice_selects_the_same_rows() -> None:
+    """run_physics reads the hardpoints through a slice when their site ids are an
+    increasing arithmetic progression; it must select exactly the rows the index does."""
+    from mjsim.physics import _as_slice
+
+    table = np.arange(120.0).reshape(40, 3)
+    for index in ([4, 11, 18, 25], [3], [0, 1, 2, 3], [5, 2], [1, 2, 4], [7, 7], []):
+        index = np.array(index, dtype=int)
+        np.testing.assert_array_equal(table[_as_slice(index), :2], table[index, :2])
+    assert isinstance(_as_slice(np.array([4, 11, 18, 25])), slice)
+    assert not isinstance(_as_slice(np.array([1, 2, 4])), slice)
