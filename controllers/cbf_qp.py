@@ -478,10 +478,12 @@ class CbfQp:
         then no barrier can reach 0 within it."""
         zoh = self._zoh
         u = result.u
-        speed = math.sqrt(float((u * u).sum(axis=1).max()))
+        (a0, b0), (a1, b1), (a2, b2), (a3, b3) = u.tolist()  # floats: 4 rows, no numpy calls
+        speed = math.sqrt(max(a0 * a0 + b0 * b0, a1 * a1 + b1 * b1, a2 * a2 + b2 * b2,
+                              a3 * a3 + b3 * b3))
         e_p = zoh.projection_allowance(self.params.delta_min) if self.params.projection_allowance \
             else 0.0
-        nearest = min(min(result.h_obstacle.tolist(), default=math.inf),
+        nearest = min(min(self._disc_family.h, default=math.inf),
                       min(self._vehicle_family.h if self._vehicle_rows else (),
                           default=math.inf))
         for family in self._polygon_families:
