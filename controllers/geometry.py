@@ -188,7 +188,8 @@ def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
         p: (4, 2) [m]. d: edge length [m]. iterations: Gauss-Newton steps.
     Returns:
         Projected positions, (4, 2) [m]; all NaN for a degenerate ring (a
-        zero-length edge, or J J^T singular), as for a non-finite input.
+        zero-length edge, or an exactly zero pivot of J J^T), as for a
+        non-finite input.
     """
     try:
         return _project_edges(p, d, iterations)

@@ -159,6 +159,34 @@ def test_input_is_not_modified_and_zero_iterations_is_a_copy() -> None:
     assert unchanged is not p
 
 
+def test_one_step_is_the_minimum_norm_gauss_newton_step() -> None:
+    """The float implementation against the formula it unrolls, written with
+    numpy here: dp = -J^T (J J^T)^-1 c with J the edges' unit-vector rows."""
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        p = rhombus(2.0, rng.uniform(1.2, 3.7), rng.uniform(0, 6.3), rng.uniform(0, 9, 2))
+        p = p + rng.normal(0.0, 0.05, p.shape)
+        jac, c = np.zeros((4, 8)), np.zeros(4)
+        for r, (i, j) in enumerate(RING):
+            e = p[i] - p[j]
+            n = e / np.linalg.norm(e)
+            jac[r, 2 * i:2 * i + 2], jac[r, 2 * j:2 * j + 2] = n, -n
+            c[r] = np.linalg.norm(e) - 2.0
+        expected = p - (jac.T @ np.linalg.solve(jac @ jac.T, c)).reshape(4, 2)
+        np.testing.assert_allclose(project_edges(p, 2.0, iterations=1), expected,
+                                   rtol=0, atol=1e-13)
+
+
+def test_degenerate_ring_gives_nan_not_an_exception() -> None:
+    """A zero-length edge, or a non-finite input: NaN positions, which the runners'
+    QP then rejects as a non-finite state."""
+    coincident = np.array([[0.0, 0.0], [0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
+    non_finite = rhombus(2.0, 2.5, 0.3, np.array([4.0, 1.0]))
+    non_finite[2, 1] = np.nan
+    for p in (coincident, non_finite):
+        assert np.isnan(project_edges(p, 2.0)).all()
+
+
 # ---------------------------------------------------------------- general configurations
 
 
