@@ -303,6 +303,11 @@ class CbfQp:
         self._barrier_rows = np.concatenate(
             [np.arange(r.start, r.stop) for f, r in zip(self.families, self.family_rows)
              if f.barrier] or [np.zeros(0, dtype=int)])
+        if self._barrier_rows.size and np.array_equal(
+                self._barrier_rows, np.arange(self._barrier_rows[0], self._barrier_rows[-1] + 1)):
+            # Consecutive families: a slice reads them as a view (barrier_rows()
+            # runs at every physics control step), not through a fancy index.
+            self._barrier_rows = slice(int(self._barrier_rows[0]), int(self._barrier_rows[-1]) + 1)
         self._relaxed_upper: list[float] = []  # the barrier rows' bounds with u = 0 feasible
         self._A = np.zeros((self.num_rows, 10))
         self._A_flat = self._A.reshape(-1)  # a view: writes land in _A
@@ -458,7 +463,7 @@ class CbfQp:
         last assembled state as (A (R, 8), upper (R,)): A vec(u) <= upper
         [m/s]; copies."""
         rows = self._barrier_rows
-        return self._A[rows, :8], self._upper[rows]
+        return self._A[rows, :8].copy(), self._upper[rows].copy()
 
     def _relax(self) -> bool:
         """Raise the sampled-data bounds of the barrier rows to 0 (u = 0

@@ -196,19 +196,20 @@ def violation(qp: CbfQp, p: np.ndarray, u: np.ndarray, slack: np.ndarray) -> flo
 
 
 def _time_cbf_qp(params: QpParams, states: np.ndarray, solver: str = "daqp"
-                 ) -> tuple[np.ndarray, list[float], np.ndarray]:
+                 ) -> tuple[np.ndarray, list[float], np.ndarray, np.ndarray]:
     """Per-state wall time of CbfQp.solve [us] (after one untimed set-up solve),
-    costs and inputs u (T, 4, 2) [m/s]."""
+    costs, inputs u (T, 4, 2) [m/s] and fallback flags (T,)."""
     qp = CbfQp(params, solver=solver)
     qp.solve(states[0])
     times, costs, inputs = np.empty(len(states)), [], np.empty((len(states), 4, 2))
+    fallback = np.zeros(len(states), dtype=bool)
     for k, p in enumerate(states):
         start = time.perf_counter_ns()
         result = qp.solve(p)
         times[k] = (time.perf_counter_ns() - start) * 1e-3
         costs.append(objective(params, result.u, result.slack))
-        inputs[k] = result.u
-    return times, costs, inputs
+        inputs[k], fallback[k] = result.u, result.fallback
+    return times, costs, inputs, fallback
 
 
 def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_STRIDE,
@@ -228,8 +229,9 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
     Returns:
         JSON-ready dict: ``control_step_median_us`` (CbfQp with DAQP, every
         state), ``control_step_median_us_osqp`` (CbfQp with OSQP alone,
-        ``solver="osqp"``), ``daqp_speedup_vs_osqp``, the largest |u| and
-        relative objective differences between the two,
+        ``solver="osqp"``), ``daqp_speedup_vs_osqp``, the fallbacks of
+        each, the largest |u| and relative objective differences between
+        the two on the states both solved,
         ``cvxpy_step_median_us`` (parameter assembly + ``problem.solve``),
         ``speedup_vs_cvxpy`` (their ratio), the state counts each used,
         ``control_step_median_us_cvxpy_states`` and ``speedup_same_states``
@@ -248,9 +250,10 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         try:
-            ours, ours_cost, ours_u = _time_cbf_qp(params, states)
-            osqp_times, osqp_cost, osqp_u = _time_cbf_qp(params, states, solver="osqp")
-            ours_subset, ours_subset_cost, _ = _time_cbf_qp(params, subset)
+            ours, ours_cost, ours_u, ours_fallback = _time_cbf_qp(params, states)
+            osqp_times, osqp_cost, osqp_u, osqp_fallback = _time_cbf_qp(params, states,
+                                                                        solver="osqp")
+            ours_subset, ours_subset_cost, _, _ = _time_cbf_qp(params, subset)
             cvx = CvxpyQp(params)
             cvx.set_state(subset[0])
             cvx.solve()
@@ -274,6 +277,9 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
     ours_subset_med = float(np.median(ours_subset))
     theirs_med = float(np.median(theirs))
     osqp_med = float(np.median(osqp_times))
+    both = ~(ours_fallback | osqp_fallback)  # states both solved (OSQP alone fails on some)
+    rel_cost = (np.abs(np.subtract(ours_cost, osqp_cost))
+                / np.maximum(np.abs(ours_cost), 1e-12))[both]
     return {
         "control_step_median_us": ours_med,
         "cvxpy_step_median_us": theirs_med,
@@ -291,9 +297,11 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
         "with_safety": bool(with_safety),
         "control_step_median_us_osqp": osqp_med,
         "daqp_speedup_vs_osqp": osqp_med / ours_med,
-        "daqp_vs_osqp_max_abs_u_diff": float(np.max(np.abs(ours_u - osqp_u))),
-        "daqp_vs_osqp_max_rel_objective_diff": float(np.max(
-            np.abs(np.subtract(ours_cost, osqp_cost)) / np.maximum(np.abs(ours_cost), 1e-12))),
+        "qp_fallbacks_daqp": int(ours_fallback.sum()),
+        "qp_fallbacks_osqp_alone": int(osqp_fallback.sum()),
+        "daqp_vs_osqp_max_abs_u_diff": float(np.max(np.abs(ours_u - osqp_u)[both],
+                                                    initial=0.0)),
+        "daqp_vs_osqp_max_rel_objective_diff": float(np.max(rel_cost, initial=0.0)),
     }
 
 

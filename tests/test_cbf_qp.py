@@ -842,3 +842,19 @@ def test_family_assembly_is_bit_identical_to_the_single_loop(
         assert qp._A_flat[qp._fill_flat].tolist() == vals
         assert qp._upper[: len(upper)].tolist() == upper
         assert qp._relaxed_upper == relaxed
+
+
+def test_barrier_rows_are_copies_of_the_named_barrier_rows(safety_params: QpParams) -> None:
+    """barrier_rows(): the obstacle, polygon and vehicle rows of the last assembled
+    state, picked here by name from constraint_rows, as copies."""
+    qp = CbfQp(safety_params)
+    p = PAPER_SQUARE + 0.01
+    rows = qp.constraint_rows(p)
+    picked = [k for k, name in enumerate(rows.names)
+              if name.startswith(("obstacle", "polygon", "vehicle"))]
+    A, upper = qp.barrier_rows()
+    np.testing.assert_array_equal(A, rows.A[picked, :8])
+    np.testing.assert_array_equal(upper, rows.upper[picked])
+    A[:] = np.nan
+    upper[:] = np.nan
+    assert np.isfinite(qp.barrier_rows()[0]).all() and np.isfinite(qp.barrier_rows()[1]).all()
