@@ -205,7 +205,9 @@ class Safety:
             velocity), where a velocity loop with time constant tau puts
             them by the time a new command acts. For a first-order loop
             v_dot = (u - v) / tau that point moves exactly with u, which is
-            Assumption 1 for the state the barriers see. 0 disables.
+            Assumption 1 for the state the barriers see. The default is
+            about the time constant 1 / flight.velocity_gain of the default
+            velocity loop (1/12 s); 0 disables.
     """
 
     obstacle_margin: float = 0.10
@@ -214,7 +216,7 @@ class Safety:
     anchor_bandwidth: float = 0.0
     tracking_gain: float = 4.0
     barrier_linear_gain: float = 2.0
-    lag_compensation: float = 0.0
+    lag_compensation: float = 0.08
 
 
 @dataclass(frozen=True)

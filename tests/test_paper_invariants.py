@@ -10,8 +10,9 @@ checked in CI, not only under ``-m slow``.
 A minimum over the first 25 s can only be >= the 100 s minimum and a
 maximum only <=, so each threshold below is the README's printed value
 moved by half a unit of its last printed digit (the rounding it was printed
-with). The lead's guidance change will move the default run's numbers:
-re-baseline these constants together with the README's table.
+with). Measured 2026-12-17 with the lag compensation (safety.lag_compensation
+= 0.08 s) and without the escape layer; a guidance change re-baselines these
+constants together with the README's table.
 """
 
 from __future__ import annotations
@@ -27,23 +28,23 @@ PREFIX_S = 25.0
 """Simulated time: the squeeze, the dwell and O3's closest pass [s]."""
 
 # README, "Physics plant: what Assumption 1 costs", column "default" (100 s):
-PAYLOAD_CLEARANCE_MIN_M = (0.127 - 0.0005, 0.089 - 0.0005, 0.096 - 0.0005)
-"""'payload clearance min (O1, O2, O3) | 0.127, 0.089, 0.096 m'."""
+PAYLOAD_CLEARANCE_MIN_M = (0.129 - 0.0005, 0.086 - 0.0005, 0.096 - 0.0005)
+"""'payload clearance min (O1, O2, O3) | 0.129, 0.086, 0.096 m'."""
 
-HARDPOINT_CLEARANCE_MIN_M = (0.217 - 0.0005, 0.170 - 0.0005, 0.168 - 0.0005)
-"""'hardpoint clearance min | 0.217, 0.170, 0.168 m'."""
+HARDPOINT_CLEARANCE_MIN_M = (0.190 - 0.0005, 0.153 - 0.0005, 0.177 - 0.0005)
+"""'hardpoint clearance min | 0.190, 0.153, 0.177 m'."""
 
-EDGE_DRIFT_3D_MAX_M = 6.5e-6 + 0.05e-6
-"""'3-D edge drift max (ball-joint anchors) | 6.5e-6 m'."""
+EDGE_DRIFT_3D_MAX_M = 7.2e-6 + 0.05e-6
+"""'3-D edge drift max (ball-joint anchors) | 7.2e-6 m'."""
 
-EDGE_DRIFT_XY_MAX_M = 1.9e-4 + 0.05e-4
-"""'xy edge drift max (what the QP sees) | 1.9e-4 m'."""
+EDGE_DRIFT_XY_MAX_M = 4.1e-4 + 0.05e-4
+"""'xy edge drift max (what the QP sees) | 4.1e-4 m'."""
 
-DIAG13_RANGE_M = (2.823 - 0.0005, 3.839 + 0.0005)
-"""'|p_13| range | 2.823 .. 3.839 m'; within the paper's [delta_min, delta_max]."""
+DIAG13_RANGE_M = (2.828 - 0.0005, 3.840 + 0.0005)
+"""'|p_13| range | 2.828 .. 3.840 m'; within the paper's [delta_min, delta_max]."""
 
-ALTITUDE_ERROR_MAX_M = 0.033 + 0.0005
-"""'rotor saturation / altitude error max | 0.10 % / 0.033 m'."""
+ALTITUDE_ERROR_MAX_M = 0.032 + 0.0005
+"""'rotor saturation / altitude error max | 0.18 % / 0.032 m'."""
 
 CENTROID_ERROR_AT_PREFIX_END_M = 1.5
 """Progress: past the squeeze and the dwell, the centroid is 1.20 m from the
