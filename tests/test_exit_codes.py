@@ -137,12 +137,15 @@ deadlock_time = 3.0
 -0.065 m from t = 11.9 s) and the formation comes to rest in front of the
 obstacles (deadlock reported at 16.8 s with a 3 s hold)."""
 
-UNSTABLE = PAPER.replace("[sim]", "[flight]\nattitude_kp = 1e7\nattitude_kd = 1e4\n[sim]")
+UNSTABLE = PAPER.replace("[sim]", "[flight]\nattitude_kp = 1e7\nattitude_kd = 1e4\n"
+                                  "[safety]\nlag_compensation = 0.0\n[sim]")
 """Attitude gains 10^4 times the default: the rotors saturate bang-bang at
 every step, the vehicles tumble into each other and the floor, and MuJoCo
 reports a bad acceleration (mjWARN_BADQACC) at t = 0.95 s, with every
 rotor command finite and inside [0, 10.5] N. (At 1e9 / 1e6 the same
-happens; sim.timestep is not used: the plant ignores it, see the report.)"""
+happens; sim.timestep is not used: the plant ignores it, see the report.)
+Without the lag compensation: with it (the default 0.08 s) the same gains
+fly the first 3 s without a warning (measured 2026-12-17)."""
 
 
 @pytest.fixture(autouse=True)
@@ -293,7 +296,7 @@ def test_fly_physics_blow_up_exits_5(tmp_path: Path, capsys, allow_unsafe: bool)
 
 BAD_INPUT = [
     ("unknown-key", PAPER.replace("[sim]", "[sim]\ndeadlock_tme = 3.0"), [],
-     "error: sim.deadlock_tme: unknown key (value 3.0)"),
+     "error: sim.deadlock_tme: unknown key (got 3.0)"),
     ("bad-value", PAPER.replace("[sim]", "[sim]\ndeadlock_time = -3.0"), [],
      "error: sim.deadlock_time: must be positive (got -3.0)"),
     ("bad-gain", PAPER.replace("[sim]", "[flight]\nattitude_kp = 0.0\n[sim]"), [],

@@ -178,8 +178,8 @@ def test_physics_run_is_bit_identical_when_repeated(kernel: str) -> None:
     second = run_physics(scenario, PhysicsOptions(duration=1.0, flight_kernel=kernel))
     a, b = first.arrays(), second.arrays()
     assert a.keys() == b.keys()
-    for name in a:
-        assert np.array_equal(a[name], b[name]), name
+    for name in a:  # bit for bit; NaN (e.g. escape_gave_up_s: never) equals NaN
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name, strict=True)
     assert str(first.extra["flight_kernel"]) == kernel
 
 
@@ -205,16 +205,21 @@ def test_physics_options_reject_an_unknown_flight_kernel() -> None:
 
 @pytest.mark.parametrize("with_safety", [True, False])
 def test_default_and_paper_exact_run_the_qp_on_the_measured_state(with_safety: bool) -> None:
-    """By default and with --paper-exact the QP sees the MuJoCo hardpoints themselves, and
-    the command is the QP output plus the velocity integral, z_k+1 = z_k + k_I T (u_k - v)."""
+    """By default and with --paper-exact the QP sees the MuJoCo hardpoints (by default
+    predicted safety.lag_compensation ahead by their measured velocity), and the command
+    is the QP output plus the velocity integral, z_k+1 = z_k + k_I T (u_k - v)."""
     scenario = load_scenario()
     log = run_physics(scenario, PhysicsOptions(duration=0.5, with_safety=with_safety))
     assert str(log.extra["guidance_input"]) == "measured"
     # The QP's inputs were the measured hardpoints: a fresh QP re-solved on the logged
-    # hardpoint xy, in order, gives the logged outputs bit for bit.
-    qp = CbfQp(qp_params(scenario, with_safety))
+    # hardpoint xy (plus tau v by default), in order, gives the logged outputs bit for bit.
+    tau = scenario.safety.lag_compensation if with_safety else 0.0
+    assert tau > 0 or not with_safety
+    qp = CbfQp(qp_params(scenario, with_safety, sampled_data=with_safety,
+                         projection_allowance=False))
     for k in range(len(log.t)):
-        np.testing.assert_array_equal(qp.solve(log.extra["hardpoints"][k, :, :2]).u, log.u[k])
+        state = log.extra["hardpoints"][k, :, :2] + tau * log.extra["velocity"][k, :, :2]
+        np.testing.assert_array_equal(qp.solve(state).u, log.u[k])
     # Independent re-integration of z from the logged u and hardpoint velocities.
     step = scenario.flight.velocity_integral_gain / scenario.guidance.control_rate
     limit, u_max = scenario.flight.velocity_integral_limit, scenario.guidance.u_max
@@ -233,8 +238,9 @@ def test_velocity_integral_breaks_the_tendon_deadlock_in_front_of_o2() -> None:
     """Without integral action the 2-4 tendon's steady force holds the formation in front
     of O2 (centroid x < 7 m at 35 s, at rest since ~10 s); with the default k_I = 2 1/s it
     passes the obstacle and nears the target (README, "Why the measured realization
-    needs integral action")."""
-    scenario = load_scenario()
+    needs integral action"). Both without the escape layer, which would leave that
+    equilibrium by a route round O2 instead."""
+    scenario = load_scenario().with_overrides(**{"escape.mode": "off"})
     with_integral = run_physics(scenario, PhysicsOptions(duration=35.0, record_state=False))
     without = run_physics(scenario.with_overrides(**{"flight.velocity_integral_gain": 0.0}),
                           PhysicsOptions(duration=35.0, record_state=False))
@@ -468,9 +474,10 @@ for the first ~4 s (README): its y-command switches between +-u_max every
 1.1-1.35 m/s; afterwards 0.27-0.43 m/s. The bound sits below 0.88 m/s, the
 rms of the command itself (the error of vehicles that did not follow at all)."""
 
-SATURATION_BOUND = 0.01
+SATURATION_BOUND = 0.02
 """Fraction of rotor-steps whose exact allocation left [0, 10.5] N, measured
-0.49 % over 12 s: a few milliseconds at each switch of the relay, where the
+1.34 % over 12 s with the default lag compensation (0.49 % without it, whose
+QP state does not carry the measured velocity): a few milliseconds at each switch of the relay, where the
 attitude loop asks for a tilt reversal (a torque of J k_p 0.6 rad = 1.1 N m,
 more than the hover thrust of 3.1 N per rotor can give on the 0.053 m arms
 without a rotor going below 0). Outside the relay phase nothing saturates."""

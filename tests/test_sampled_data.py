@@ -382,7 +382,9 @@ def test_eq19_as_printed_leaks_and_the_default_does_not(leak_scenario) -> None:
     from mjsim.metrics import compute_metrics
 
     printed = run_kinematic(leak_scenario, duration=40.0, paper_exact=True)
-    safe = run_kinematic(leak_scenario, duration=40.0)
+    # The sampled-data rows' own work: without the escape layer, which would
+    # leave the pocket instead of holding the formation at its boundary.
+    safe = run_kinematic(leak_scenario.with_overrides(**{"escape.mode": "off"}), duration=40.0)
     assert _run_min_clearance(printed, leak_scenario) < -0.01
     brute = _run_min_clearance(safe, leak_scenario)
     assert brute >= 0.0
