@@ -113,12 +113,14 @@ class Detection:
             and CLF row, by row name.
         obstacles: indices (into the planner's obstacle list: discs, then
             polygons) of the obstacles whose rows are active.
+        route: the route planned from it, or None (escape off, given up).
     """
 
     time: float
     centroid: np.ndarray
     multipliers: dict[str, float]
     obstacles: tuple[int, ...]
+    route: Route | None = None
 
     def describe(self) -> str:
         rows = ", ".join(f"{name} (y = {y:.3g})" for name, y in self.multipliers.items())
@@ -140,16 +142,13 @@ def kkt_multipliers(qp: CbfQp, p: np.ndarray, result: QpResult) -> dict[str, flo
     equality = np.isfinite(rows.lower) & (rows.lower == rows.upper)
     upper_active = ax >= rows.upper - ACTIVE_ROW_TOL * scale
     lower_active = np.isfinite(rows.lower) & ~equality & (ax <= rows.lower + ACTIVE_ROW_TOL * scale)
-    columns, signs, index = [], [], []
+    columns, index = [], []
     for r in np.flatnonzero(equality | upper_active | lower_active):
         if equality[r]:
             columns += [rows.A[r], -rows.A[r]]
-            signs += [1.0, -1.0]
             index += [r, r]
         else:
-            sign = 1.0 if upper_active[r] else -1.0
-            columns.append(sign * rows.A[r])
-            signs.append(sign)
+            columns.append((1.0 if upper_active[r] else -1.0) * rows.A[r])
             index.append(r)
     p_diag = np.r_[np.ones(8), 2.0 * qp.params.w1, 2.0 * qp.params.w2]
     if not columns:
@@ -183,13 +182,11 @@ class EscapeState:
         gave_up_time: when the layer stopped escaping (unreachable: 0;
             no route left or ``max_replans`` reached: that detection's time)
             [s], or None.
-        routes: the routes planned, in order.
     """
 
     detections: list[Detection] = field(default_factory=list)
     unreachable: bool = False
     gave_up_time: float | None = None
-    routes: list[Route] = field(default_factory=list)
 
 
 class EscapeGuidance:
@@ -204,6 +201,8 @@ class EscapeGuidance:
 
     def __init__(self, qp: CbfQp, params: EscapeParams | None, period: float) -> None:
         self.qp, self.params, self.period = qp, params, period
+        settings = params or EscapeParams()  # the detector runs either way
+        self._settings = settings
         qp_params = qp.params
         self.target = np.array(qp_params.target, dtype=float)
         self._clf = next(f for f in qp.families if isinstance(f, ClfTargetRows))
@@ -216,10 +215,9 @@ class EscapeGuidance:
         """Least centroid clearance of any admissible ring [m] (obstacles inflated)."""
         self.preferred_clearance = qp_params.edge_length / math.sqrt(2.0)
         """The square's circumradius [m]: it passes this in any orientation."""
-        settings = params or EscapeParams()
         self._window = max(1, int(round(settings.stall_window / period)))
         self._remaining: deque[float] = deque(maxlen=self._window + 1)
-        self._held: deque[bool] = deque(maxlen=self._window + 1)
+        self._held_steps = 0  # consecutive steps with the CLF row held
         self._walls: list[ConvexObstacle] = []
         self._route: list[tuple[float, float]] | None = None  # the polyline being followed
         self._lengths: list[float] = []  # its segment lengths [m]
@@ -240,15 +238,14 @@ class EscapeGuidance:
     # ------------------------------------------------------------ planning
 
     def _grid_for(self, centroid: np.ndarray) -> ClearanceGrid:
-        settings = self.params or EscapeParams()
+        """The planning grid (obstacles and walls), rebuilt only when the
+        centroid has left it; walls are added to it as they are made."""
         grid = self._grid
-        inside = grid is not None and np.all(
-            (centroid >= grid.origin) & (centroid <= grid.origin + grid.resolution
-                                         * (np.array(grid.shape) - 1)))
-        if grid is None or not inside or len(grid.obstacles) != len(self.obstacles) + len(
-                self._walls):
+        if grid is None or not np.all(
+                (centroid >= grid.origin)
+                & (centroid <= grid.origin + grid.resolution * (np.array(grid.shape) - 1))):
             points = np.array([centroid, self.target])
-            grid = ClearanceGrid(self.obstacles + self._walls, points, settings.resolution,
+            grid = ClearanceGrid(self.obstacles + self._walls, points, self._settings.resolution,
                                  padding=2.0 * self.preferred_clearance + 1.0)
             self._grid = grid
         return grid
@@ -275,9 +272,8 @@ class EscapeGuidance:
         self._grid = grid
 
     def _plan(self, centroid: np.ndarray) -> Route | None:
-        settings = self.params or EscapeParams()
         return plan_route(self._grid_for(centroid), centroid, self.target, self.hard_clearance,
-                          self.preferred_clearance, settings.detour_weight)
+                          self.preferred_clearance, self._settings.detour_weight)
 
     def _start(self, centroid: np.ndarray) -> None:
         self._started = True
@@ -335,28 +331,28 @@ class EscapeGuidance:
         self._clf.target = self.goal
         result = self.qp.solve(p)
         self._remaining.append(remaining)
-        self._held.append(float(result.slack[0]) > SLACK_TOL)
-        if (len(self._remaining) > self._window and remaining > self._short_of
-                and self._remaining[0] - remaining < self._stall_progress and all(self._held)):
+        self._held_steps = self._held_steps + 1 if float(result.slack[0]) > SLACK_TOL else 0
+        if (len(self._remaining) > self._window and self._held_steps > self._window
+                and remaining > self._short_of
+                and self._remaining[0] - remaining < self._stall_progress):
             centroid = np.array([cx, cy])
             multipliers = kkt_multipliers(self.qp, p, result)
             holding = [n for n in multipliers if n != "clf_target" and n != "clf_circle"]
             if holding:
-                self._detected(p, time, centroid, multipliers)
+                self._detected(time, centroid, multipliers)
             else:  # slow, but held by nothing: look again a tenth of a window later
                 for _ in range(max(1, self._window // 10)):
                     self._remaining.popleft()
-                    self._held.popleft()
         return result
 
-    def _detected(self, p: np.ndarray, time: float, centroid: np.ndarray,
+    def _detected(self, time: float, centroid: np.ndarray,
                   multipliers: dict[str, float]) -> None:
         obstacles = sorted({i for name in multipliers
                             if (i := _obstacle_index(name, self._num_discs)) is not None})
         detection = Detection(time, centroid.copy(), multipliers, tuple(obstacles))
         self.state.detections.append(detection)
         self._remaining.clear()
-        self._held.clear()
+        self._held_steps = 0
         if self.params is None or self.state.gave_up_time is not None:
             return
         if len(self.state.detections) > self.params.max_replans:
@@ -367,7 +363,7 @@ class EscapeGuidance:
         if route is None:
             self.state.gave_up_time = time
             return
-        self.state.routes.append(route)
+        detection.route = route
         self._route = [(float(x), float(y)) for x, y in route.points]
         self._lengths = [math.hypot(b[0] - a[0], b[1] - a[1])
                          for a, b in zip(self._route, self._route[1:])]

@@ -93,14 +93,12 @@ def escape_extra(guide: EscapeGuidance | PlainGuidance, enabled: bool) -> tuple[
         events.append("t=0.000 s: target unreachable: no centroid path keeps the least "
                       f"inradius of an admissible ring ({guide.hard_clearance:.3f} m) "
                       "from every obstacle")
-    routes = iter(state.routes)
     for detection in state.detections:
         events.append(detection.describe())
-        if enabled and (state.gave_up_time is None or detection.time < state.gave_up_time):
-            route = next(routes, None)
-            if route is not None:
-                events.append(f"  escape route: {len(route.points) - 1} segments, "
-                              f"{route.length:.2f} m, clearance >= {route.clearance:.3f} m")
+        route = detection.route
+        if route is not None:
+            events.append(f"  escape route: {len(route.points) - 1} segments, "
+                          f"{route.length:.2f} m, clearance >= {route.clearance:.3f} m")
     if enabled and state.gave_up_time is not None and not state.unreachable:
         events.append(f"t={state.gave_up_time:.3f} s: escape gave up (no route left "
                       "or the replans used up)")
