@@ -43,6 +43,17 @@ most ``max_replans`` times; after that, or when no route is left, the layer
 gives up and reports it. It never loops: every replan adds a wall, and the
 replans are capped.
 
+**Backing out.** A wall is kept only when the target stays reachable with
+it, and a formation pressed into a gap sits on that gap's wall: its cell is
+cut off, the wall is refused and every replan returns the route through the
+same gap (measured on a box field: five replans from within 5 cm of each
+other, each the same 5.4 m route). So a wall refused because the centroid is
+within c_hard + 2 s of it (s: the grid cell) is tried again from the last
+point of the flown centroid path that far from it. When the target is
+reachable from there with the wall, the wall is kept and the route starts by
+retracing the flown path back to that point (a path the formation has
+already flown safely), then goes on the route planned from it.
+
 **Unreachable.** Before the first step the route planner is asked whether
 the target can be reached at all with the least inradius of any admissible
 ring (:func:`~controllers.route.min_inradius`). If not, no controller can
@@ -62,7 +73,7 @@ from scipy.optimize import nnls
 
 from controllers.cbf_qp import CbfQp, QpResult
 from controllers.cbf_rows import ClfTargetRows
-from controllers.convex import ConvexObstacle, disc
+from controllers.convex import ConvexObstacle, disc, point_distances
 from controllers.route import (
     ClearanceGrid,
     Route,
@@ -93,6 +104,8 @@ class EscapeParams:
         resolution: cell side of the route grid [m].
         detour_weight: w of :func:`~controllers.route.plan_route`.
         max_replans: detections after which the layer gives up.
+        max_backout: longest stretch of the flown path a route may retrace to
+            get off a refused wall (module docstring, "Backing out") [m].
     """
 
     stall_window: float = 2.0
@@ -101,6 +114,7 @@ class EscapeParams:
     resolution: float = 0.1
     detour_weight: float = 4.0
     max_replans: int = 4
+    max_backout: float = 4.0
 
 
 @dataclass
@@ -114,6 +128,8 @@ class Detection:
         obstacles: indices (into the planner's obstacle list: discs, then
             polygons) of the obstacles whose rows are active.
         route: the route planned from it, or None (escape off, given up).
+        backout: length of the flown path the route retraces first [m]
+            (0: none).
     """
 
     time: float
@@ -121,6 +137,7 @@ class Detection:
     multipliers: dict[str, float]
     obstacles: tuple[int, ...]
     route: Route | None = None
+    backout: float = 0.0
 
     def describe(self) -> str:
         rows = ", ".join(f"{name} (y = {y:.3g})" for name, y in self.multipliers.items())
@@ -234,6 +251,11 @@ class EscapeGuidance:
         """The CLF target of the last step, (x, y) [m]."""
         self._grid: ClearanceGrid | None = None
         self._started = False
+        self._flown: list[tuple[float, float]] = []
+        """The centroid's path [m], a point each time it has moved a grid cell."""
+        self._backout: tuple[list[tuple[float, float]], float] | None = None
+        """(the flown points to retrace, from the centroid back, and their
+        length [m]) when the last wall refusal was resolved by backing out."""
 
     # ------------------------------------------------------------ planning
 
@@ -255,7 +277,10 @@ class EscapeGuidance:
         the next route goes around them; the gaps nearest the target first,
         and a wall only when the target stays reachable with it (the gap the
         formation came in by, in a pocket of three, stays open: it is the
-        way back out). Walls only ever add, so the layer cannot loop."""
+        way back out). A wall refused because the centroid sits on it is
+        tried again from a point of the flown path (:meth:`_backout_point`).
+        Walls only ever add, so the layer cannot loop."""
+        self._backout = None
         grid = self._grid_for(centroid)
         walls = []
         for a in range(len(obstacles)):
@@ -264,16 +289,63 @@ class EscapeGuidance:
                 if wall is not None:
                     middle = np.mean(wall.array, axis=0)
                     walls.append((float(np.linalg.norm(middle - self.target)), wall))
+        near = self.hard_clearance + 2.0 * self._settings.resolution
+        start = centroid
         for _, wall in sorted(walls, key=lambda item: item[0]):
             walled = grid.adding(wall)
-            if reachable(walled, centroid, self.target, self.hard_clearance):
+            if reachable(walled, start, self.target, self.hard_clearance):
                 grid = walled
                 self._walls.append(wall)
+            elif self._backout is None and float(point_distances(start, wall)) < near:
+                backout = self._backout_point(walled, wall, near)
+                if backout is not None:
+                    grid = walled
+                    self._walls.append(wall)
+                    self._backout = backout
+                    start = np.array(backout[0][-1])
         self._grid = grid
 
+    def _backout_point(self, walled: ClearanceGrid, wall: ConvexObstacle, near: float
+                       ) -> tuple[list[tuple[float, float]], float] | None:
+        """The flown path back from the centroid to its last point at least
+        ``near`` [m] from ``wall`` from which the target is reachable in
+        ``walled``, within ``max_backout`` of path; None when there is none.
+        Returns (the points, centroid first; the path's length [m])."""
+        flown = self._flown
+        points = [flown[-1]]
+        length = 0.0
+        low = walled.origin
+        high = walled.origin + walled.resolution * (np.array(walled.shape) - 1)
+        for k in range(len(flown) - 2, -1, -1):
+            (ax, ay), (bx, by) = flown[k + 1], flown[k]
+            length += math.hypot(bx - ax, by - ay)
+            if length > self._settings.max_backout:
+                return None
+            points.append(flown[k])
+            q = np.array(flown[k])
+            if not np.all((q >= low) & (q <= high)):
+                return None
+            if (float(point_distances(q, wall)) >= near
+                    and reachable(walled, q, self.target, self.hard_clearance)):
+                return points, length
+        return None
+
     def _plan(self, centroid: np.ndarray) -> Route | None:
-        return plan_route(self._grid_for(centroid), centroid, self.target, self.hard_clearance,
-                          self.preferred_clearance, self._settings.detour_weight)
+        """The route from the centroid: straight from it, or, after backing
+        out, along the flown path to the back-out point and on from there."""
+        if self._backout is None:
+            return plan_route(self._grid_for(centroid), centroid, self.target,
+                              self.hard_clearance, self.preferred_clearance,
+                              self._settings.detour_weight)
+        retrace, _ = self._backout
+        grid = self._grid  # covers the back-out point: it is on the flown path near the centroid
+        onward = plan_route(grid, np.array(retrace[-1]), self.target, self.hard_clearance,
+                            self.preferred_clearance, self._settings.detour_weight)
+        if onward is None:
+            return None
+        back = np.array([tuple(centroid)] + retrace[1:])
+        points = np.vstack([back, onward.points[1:]])
+        return Route(points, onward.clearance)
 
     def _start(self, centroid: np.ndarray) -> None:
         self._started = True
@@ -326,6 +398,9 @@ class EscapeGuidance:
         cx, cy = 0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4)
         if not self._started:
             self._start(np.array([cx, cy]))
+        flown = self._flown
+        if not flown or math.hypot(cx - flown[-1][0], cy - flown[-1][1]) >= self._settings.resolution:
+            flown.append((cx, cy))
         gx, gy, remaining = self._carrot(cx, cy)
         self.goal = (gx, gy)
         self._clf.target = self.goal
@@ -364,6 +439,7 @@ class EscapeGuidance:
             self.state.gave_up_time = time
             return
         detection.route = route
+        detection.backout = 0.0 if self._backout is None else self._backout[1]
         self._route = [(float(x), float(y)) for x, y in route.points]
         self._lengths = [math.hypot(b[0] - a[0], b[1] - a[1])
                          for a, b in zip(self._route, self._route[1:])]

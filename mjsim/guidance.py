@@ -69,7 +69,8 @@ def escape_params(scenario: Scenario, paper_exact: bool = False) -> EscapeParams
         return None
     return EscapeParams(stall_window=e.stall_window, stall_speed=e.stall_speed,
                         lookahead=e.lookahead, resolution=e.resolution,
-                        detour_weight=e.detour_weight, max_replans=int(e.max_replans))
+                        detour_weight=e.detour_weight, max_replans=int(e.max_replans),
+                        max_backout=e.max_backout)
 
 
 def escape_extra(guide: EscapeGuidance | PlainGuidance, enabled: bool) -> tuple[dict[str, np.ndarray], list[str]]:
@@ -98,7 +99,9 @@ def escape_extra(guide: EscapeGuidance | PlainGuidance, enabled: bool) -> tuple[
         route = detection.route
         if route is not None:
             events.append(f"  escape route: {len(route.points) - 1} segments, "
-                          f"{route.length:.2f} m, clearance >= {route.clearance:.3f} m")
+                          f"{route.length:.2f} m, clearance >= {route.clearance:.3f} m"
+                          + (f", first retracing {detection.backout:.2f} m of the flown path"
+                             if detection.backout > 0.0 else ""))
     if enabled and state.gave_up_time is not None and not state.unreachable:
         events.append(f"t={state.gave_up_time:.3f} s: escape gave up (no route left "
                       "or the replans used up)")

@@ -349,6 +349,9 @@ class Escape:
         detour_weight: how much longer a wide detour may be than a squeeze
             through a gap narrower than the square (factor 1 + w).
         max_replans: detections after which the layer gives up (a whole number).
+        max_backout: longest stretch of the flown path a route may retrace
+            to get off the wall of a gap the formation is held in; 0 never
+            backs out [m].
     """
 
     mode: str = "route"
@@ -358,6 +361,7 @@ class Escape:
     resolution: float = EscapeParams.resolution
     detour_weight: float = EscapeParams.detour_weight
     max_replans: float = EscapeParams.max_replans
+    max_backout: float = EscapeParams.max_backout
 
 
 @dataclass(frozen=True)
@@ -868,6 +872,7 @@ def validate(s: Scenario, obstacle_keys: tuple[str, ...] | None = None) -> None:
     for name in ("stall_window", "stall_speed", "lookahead", "resolution"):
         _check(getattr(e, name) > 0, f"escape.{name}", "must be positive", getattr(e, name))
     _check(e.detour_weight >= 0, "escape.detour_weight", "must be >= 0", e.detour_weight)
+    _check(e.max_backout >= 0, "escape.max_backout", "must be >= 0", e.max_backout)
     _check(e.max_replans >= 0 and float(e.max_replans).is_integer(), "escape.max_replans",
            "must be a whole number >= 0", e.max_replans)
 

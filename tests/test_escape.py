@@ -13,6 +13,7 @@ an independent QP solver, and the QP without it.
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from controllers.escape import EscapeGuidance, EscapeParams, kkt_multipliers
 from mjsim.cli import EXIT_STUCK, main
 from mjsim.kinematic import run_kinematic
 from mjsim.metrics import compute_metrics, min_clearance
-from mjsim.scenario import parse_scenario
+from mjsim.scenario import load_scenario, parse_scenario
 
 SQUARE = [[0.0, 1.0], [0.0, -1.0], [2.0, -1.0], [2.0, 1.0]]  # centroid (1, 0), side 2
 
@@ -84,7 +85,7 @@ def pocket_run():
 
 
 def test_pocket_equilibrium_is_detected_before_rest(pocket_run):
-    s, log, m = pocket_run
+    _, log, m = pocket_run
     assert m["deadlock"] is True and m["converged"] is False
     detected = m["equilibria_detected_s"]
     assert detected, "no KKT detection"
@@ -208,3 +209,118 @@ def test_enclosed_target_is_reported_unreachable_and_exits_4(tmp_path, capsys, m
     assert min(m["obstacle_clearance_min_m"]) > 0
     if command == "fly":
         assert m["collisions"] == 0
+
+
+# ---------------------------------------------------------------- backing out
+
+GAP_BOXES = (((5.0, 0.6), (6.0, 0.6), (6.0, 3.0), (5.0, 3.0)),
+             ((5.0, -3.0), (6.0, -3.0), (6.0, -0.6), (5.0, -0.6)))
+"""Two boxes with a 1.2 m gap at x = 5..6: wider than twice the least
+inradius (2 x 0.484 m), so the grid sees a way through it."""
+
+
+def _crosses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> bool:
+    """Whether segments ab and cd intersect (orientation test, brute force)."""
+    def orient(p, q, r):
+        return np.sign((q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]))
+    return (orient(a, b, c) != orient(a, b, d)) and (orient(c, d, a) != orient(c, d, b))
+
+
+def _guide_at_the_gap(max_backout: float):
+    """A guide whose formation has flown from x = 1 to x = 5.3 along y = 0 and
+    is held in the mouth of the gap: the centroid 0.2 m from the wall
+    joining the boxes' centres, so the wall cuts its grid cell off."""
+    from controllers.convex import ConvexObstacle
+
+    params = QpParams(edge_length=2.0, target=(10.0, 0.0), standoff_radius=2 ** 0.5,
+                      polygon_obstacles=tuple(ConvexObstacle(v) for v in GAP_BOXES),
+                      sampled_data_period=0.01)
+    guide = EscapeGuidance(CbfQp(params), EscapeParams(max_backout=max_backout), 0.01)
+    square = np.array(SQUARE, dtype=float) - (1.0, 0.0)  # centroid at the origin
+    for k, x in enumerate(np.arange(1.0, 5.3 + 1e-9, 0.05)):
+        guide.solve(square + (x, 0.0), 0.01 * k)
+    held_by = {"polygon1_witness1": 1.0, "polygon2_witness1": 1.0, "clf_target": 1.0}
+    guide._detected(1.0, np.array([5.3, 0.0]), held_by)
+    return guide, guide.state.detections[-1]
+
+
+def test_a_wall_refused_at_the_centroid_is_kept_by_backing_out_along_the_flown_path():
+    from controllers.route import obstacle_clearance
+
+    guide, detection = _guide_at_the_gap(max_backout=4.0)
+    route = detection.route
+    assert route is not None and detection.backout > 0.0
+    points = route.points
+    np.testing.assert_allclose(points[0], (5.3, 0.0))
+    # The retraced part lies on the flown path (y = 0, x decreasing) and ends
+    # at least c_hard + 2 s from the wall at x = 5.5.
+    near = guide.hard_clearance + 2.0 * guide._settings.resolution
+    retrace = points[np.cumsum(np.r_[0.0, np.linalg.norm(np.diff(points, axis=0), axis=1)])
+                     <= detection.backout + 1e-9]
+    assert len(retrace) >= 2
+    np.testing.assert_allclose(retrace[:, 1], 0.0, atol=1e-12)
+    assert np.all(np.diff(retrace[:, 0]) < 0)
+    assert 5.5 - retrace[-1, 0] >= near
+    assert detection.backout == pytest.approx(5.3 - retrace[-1, 0])
+    # No segment of the route passes through the gap, and the whole route
+    # keeps the hard clearance (up to the grid's s / sqrt(2)) from the boxes.
+    gap = (np.array([5.5, -0.6]), np.array([5.5, 0.6]))
+    assert not any(_crosses(a, b, *gap) for a, b in itertools.pairwise(points))
+    dense = np.concatenate([np.linspace(a, b, 50) for a, b in itertools.pairwise(points)])
+    onward = dense[np.linalg.norm(dense - (5.3, 0.0), axis=1) > near]  # off the retraced stretch
+    assert obstacle_clearance(onward, guide.obstacles).min() >= (
+        guide.hard_clearance - guide._settings.resolution / np.sqrt(2) - 1e-9)
+    np.testing.assert_allclose(points[-1], (10.0, 0.0))
+
+
+def test_without_backing_out_the_refused_wall_leaves_the_route_through_the_gap():
+    guide, detection = _guide_at_the_gap(max_backout=0.0)
+    assert detection.backout == 0.0 and not guide._walls
+    gap = (np.array([5.5, -0.6]), np.array([5.5, 0.6]))
+    points = detection.route.points
+    assert any(_crosses(a, b, *gap) for a, b in itertools.pairwise(points))
+
+
+WEDGE = Path(__file__).parent / "data" / "box_gap_wedge.toml"
+
+
+def _wedge_gap_distance(log, s) -> np.ndarray:
+    """Distance from the centroid to the segment joining the centres of the
+    3rd and 4th boxes (the gap the formation wedges into), per sample [m]."""
+    a, b = (np.mean(s.polygon_obstacles[k].vertices, axis=0) for k in (2, 3))
+    c = log.p.mean(axis=1)
+    t = np.clip(((c - a) @ (b - a)) / ((b - a) @ (b - a)), 0.0, 1.0)
+    return np.linalg.norm(c - (a + t[:, None] * (b - a)), axis=1)
+
+
+def test_physics_wedge_backs_out_of_the_gap():
+    """CI twin of the slow test below: within 14 s the formation is held in
+    the gap (a KKT detection at 8.8 s), the escape retraces the flown path,
+    and the centroid has moved away from the gap; no contact, no QP failure."""
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = load_scenario(WEDGE)
+    log = run_physics(s, PhysicsOptions(duration=14.0, record_state=False))
+    detections = log.extra["escape_detections_s"]
+    assert len(detections) == 1
+    assert any("first retracing" in e for e in log.events)
+    k = int(np.searchsorted(log.t, detections[0]))
+    distance = _wedge_gap_distance(log, s)
+    assert distance[k] < 0.3  # pressed into the gap when detected
+    assert distance[-1] > distance[k] + 0.5  # and out of it since
+    assert int(log.extra["collisions"]) == 0 and not log.qp_fallback.any()
+    assert log.extra["step_clearance"].min() > 0
+
+
+@pytest.mark.slow
+def test_physics_wedge_arrives_after_backing_out():
+    """The full 60 s: one detection, arrival, 0 contacts, clearance > 0 (without
+    backing out it deadlocks: five replans of the same route, then gives up)."""
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = load_scenario(WEDGE)
+    log = run_physics(s, PhysicsOptions(record_state=False))
+    m = compute_metrics(log, s)
+    assert m["converged"] and not m["deadlock"]
+    assert len(m["equilibria_detected_s"]) == 1
+    assert m["collisions"] == 0 and min(m["intersample_clearance_min_m"]) > 0

@@ -582,6 +582,7 @@ def test_with_overrides_applies_and_keeps_the_original() -> None:
     ({"escape.max_replans": 2.5}, "escape.max_replans: must be a whole number >= 0 (got 2.5)"),
     ({"escape.stall_window": 0.0}, "escape.stall_window: must be positive (got 0.0)"),
     ({"escape.detour_weight": -1.0}, "escape.detour_weight: must be >= 0 (got -1.0)"),
+    ({"escape.max_backout": -0.5}, "escape.max_backout: must be >= 0 (got -0.5)"),
 ])
 def test_with_overrides_revalidates(changes: dict[str, Any], fragment: str) -> None:
     with pytest.raises(ScenarioError) as info:
