@@ -77,6 +77,8 @@ def escape_extra(guide: EscapeGuidance | PlainGuidance, enabled: bool) -> tuple[
     """The escape layer's record for a run log: ``extra`` entries and event lines.
 
     ``escape_detections_s``: time of each detected equilibrium [s];
+    ``escape_backout_m``: per detection, the length of flown path its route
+    retraces first [m] (0: none);
     ``escape_unreachable``: 1 when the target was proven unreachable;
     ``escape_gave_up_s``: when the layer stopped escaping [s], NaN if never;
     ``escape``: "route" or "off". The per-step CLF target is logged by the
@@ -85,6 +87,7 @@ def escape_extra(guide: EscapeGuidance | PlainGuidance, enabled: bool) -> tuple[
     extra = {
         "escape": np.array("route" if enabled else "off"),
         "escape_detections_s": np.array([d.time for d in state.detections], dtype=float),
+        "escape_backout_m": np.array([d.backout for d in state.detections], dtype=float),
         "escape_unreachable": np.array(int(state.unreachable)),
         "escape_gave_up_s": np.array(np.nan if state.gave_up_time is None
                                      else state.gave_up_time),

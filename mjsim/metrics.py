@@ -175,6 +175,8 @@ def compute_metrics(log: RunLog, scenario: Scenario) -> dict[str, Any]:
         "equilibrium_at_end_s": equilibrium_at_end,
         "unreachable": unreachable,
         "escape_gave_up_s": None if not np.isfinite(gave_up) else float(gave_up),
+        "escape_backout_m": [float(v) for v in np.asarray(
+            log.extra.get("escape_backout_m", np.zeros(0)), dtype=float)],
         "shape_in_bounds": bool(diag13.min() >= g.delta_min and diag13.max() <= g.delta_max),
         "converged": bool(converged[-1]),
         "arrival_time_s": None if arrival_index is None else float(log.t[arrival_index]),

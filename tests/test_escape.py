@@ -304,6 +304,8 @@ def test_physics_wedge_backs_out_of_the_gap():
     detections = log.extra["escape_detections_s"]
     assert len(detections) == 1
     assert any("first retracing" in e for e in log.events)
+    backout = compute_metrics(log, s)["escape_backout_m"]
+    assert len(backout) == 1 and 0.1 < backout[0] <= s.escape.max_backout
     k = int(np.searchsorted(log.t, detections[0]))
     distance = _wedge_gap_distance(log, s)
     assert distance[k] < 0.3  # pressed into the gap when detected
@@ -322,5 +324,5 @@ def test_physics_wedge_arrives_after_backing_out():
     log = run_physics(s, PhysicsOptions(record_state=False))
     m = compute_metrics(log, s)
     assert m["converged"] and not m["deadlock"]
-    assert len(m["equilibria_detected_s"]) == 1
+    assert len(m["equilibria_detected_s"]) == 1 and m["escape_backout_m"][0] > 0
     assert m["collisions"] == 0 and min(m["intersample_clearance_min_m"]) > 0
