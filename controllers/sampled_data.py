@@ -69,6 +69,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.certificate_compiled import compiled_certificate_discs
 from controllers.convex import ConvexObstacle, vehicle_contact_floats
 from controllers.geometry import EDGES, signed_distances
 
@@ -178,6 +179,9 @@ def safe_input_scale(p: np.ndarray, u: np.ndarray, period: float, centers: np.nd
     if centers.shape[0] == 0 and not polygons:
         return 1.0
     if not polygons:
+        if compiled_certificate_discs is not None:
+            return compiled_certificate_discs(p, u, period, centers, radii, vehicle_radius,
+                                              projection, PROJECTION_SAFETY_FACTOR)
         return _safe_input_scale_discs(p, u, period, centers, radii, vehicle_radius, projection)
     return _safe_input_scale_numpy(p, u, period, centers, radii, vehicle_radius, projection,
                                    polygons)

@@ -16,10 +16,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controllers.cbf_qp import CbfQp, QpParams
+from controllers.certificate_compiled import compiled_certificate_discs
 from controllers.geometry import project_edges
 from controllers.sampled_data import (
+    PROJECTION_SAFETY_FACTOR,
     ZohBounds,
     _largest_scale,
+    _safe_input_scale_discs,
     _safe_input_scale_numpy,
     safe_input_scale,
     swept_clearance,
@@ -263,10 +266,11 @@ def test_certified_scale_keeps_every_barrier(seed, h0) -> None:
 @pytest.mark.parametrize("vehicle_radius", [0.0, 0.17])
 @pytest.mark.parametrize("projection", [False, True])
 def test_float_certificate_equals_the_numpy_one(vehicle_radius: float, projection: bool) -> None:
-    """Without convex obstacles safe_input_scale runs in Python floats; the numpy
-    version (which also takes polygons) gives the same alpha to rounding, on
-    states near one of three discs with inputs anywhere in the box, most of them
-    scaled (alpha < 1)."""
+    """Without convex obstacles safe_input_scale runs scalar code (Python
+    floats, or the same code compiled); the numpy version (which also takes
+    polygons) gives the same alpha to rounding, on states near one of three
+    discs with inputs anywhere in the box, most of them scaled (alpha < 1).
+    The compiled certificate equals the Python-float one bit for bit."""
     rng = np.random.default_rng(41)
     scaled = 0
     for _ in range(300):
@@ -275,10 +279,15 @@ def test_float_certificate_equals_the_numpy_one(vehicle_radius: float, projectio
                              center - rng.uniform(0.5, 2.0, 2)])
         radii = np.array([radius, 0.4, 0.3])
         u = rng.uniform(-U_MAX, U_MAX, (4, 2))
-        alpha = safe_input_scale(p, u, T, centers, radii, vehicle_radius, projection=projection)
+        alpha = _safe_input_scale_discs(p, u, T, centers, radii, vehicle_radius, projection)
         reference = _safe_input_scale_numpy(p, u, T, centers, radii, vehicle_radius,
                                             projection, ())
         assert alpha == pytest.approx(reference, rel=1e-12, abs=1e-14)
+        assert safe_input_scale(p, u, T, centers, radii, vehicle_radius,
+                                projection=projection) == alpha
+        if compiled_certificate_discs is not None:
+            assert compiled_certificate_discs(p, u, T, centers, radii, vehicle_radius,
+                                              projection, PROJECTION_SAFETY_FACTOR) == alpha
         scaled += reference < 1.0
     assert scaled >= 100
 
