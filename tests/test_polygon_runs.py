@@ -722,3 +722,49 @@ def test_plan_figures_fill_box_and_polygon_obstacles() -> None:
         assert patch.get_fill()
         dist = np.linalg.norm(xy[:, None] - corners[None], axis=2)  # as sets of points
         assert np.all(dist.min(axis=0) < 1e-12) and np.all(dist.min(axis=1) < 1e-12)
+
+
+OFFSET_DOOR = [  # a wall at x = 5.8..6.2 with a 2.2 m door at y = 1.4..3.6, off the start's line
+    {"type": "box", "center": [6.0, -1.6], "size": [0.4, 6.0]},
+    {"type": "box", "center": [6.0, 5.1], "size": [0.4, 3.0]},
+    {"type": "circle", "center": [8.5, 1.0], "radius": 0.5},
+]
+
+
+def offset_door(duration: float):
+    """The start square faces the lower wall (y in [-1, 1]), the target (11, 0)
+    lies behind it: the formation has to turn into the door and out again."""
+    return parse_scenario({
+        "name": "offset-door",
+        "formation": {"center": [1.5, 0.0], "heading": 0.0, "edge_length": 2.0},
+        "target": {"position": [11.0, 0.0], "standoff_radius": math.sqrt(2.0)},
+        "obstacles": OFFSET_DOOR, "sim": {"duration": duration}})
+
+
+def test_offset_door_is_found_and_passed_safely_in_the_kinematic_runner() -> None:
+    """Held against the wall (a KKT detection), routed through the door, safe
+    at and between every sample (brute force), and at the target (measured:
+    arrival at 50.0 s)."""
+    s = offset_door(60.0)
+    log = run_kinematic(s)
+    _through_the_door(log, s)
+    m = compute_metrics(log, s)
+    assert m["equilibria_detected_s"] and m["converged"] and not m["deadlock"]
+    centroid = log.p.mean(axis=1)
+    crossing = np.flatnonzero(np.diff(np.sign(centroid[:, 0] - 6.0)) > 0)
+    assert len(crossing) == 1 and 1.4 < centroid[crossing[0], 1] < 3.6  # through the door
+
+
+@pytest.mark.slow
+def test_offset_door_physics_arrives_without_contact() -> None:
+    """The MuJoCo plant (80 s): it stalls in the door, where the margins leave
+    the square no room, walls it off and goes round the upper wall (measured:
+    two detections, arrival at 66.9 s); 0 contacts, clearance > 0."""
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    s = offset_door(80.0)
+    log = run_physics(s, PhysicsOptions(record_state=False))
+    _through_the_door(log, s)
+    m = compute_metrics(log, s)
+    assert m["converged"] and not m["deadlock"]
+    assert m["collisions"] == 0 and min(m["intersample_clearance_min_m"]) > 0
