@@ -32,10 +32,12 @@ from collections.abc import Callable
 import numpy as np
 
 from controllers.convex import (
+    PARALLEL_TOL,
     ConvexObstacle,
     ring_rows_floats,
     vehicle_contact_floats,
 )
+from controllers.convex_compiled import ROW_SIZE, compiled_ring_rows
 from controllers.geometry import EDGES, shape_barrier
 from controllers.sampled_data import ZohBounds
 
@@ -486,15 +488,34 @@ class PolygonObstacleRows(RowFamily):
         self.columns = (_U_COLUMNS,) * self.num_rows
         self.h: list[float] = [math.inf] * self.num_rows
         self.witnesses: list[tuple[tuple[float, ...], ...]] = []
+        # The compiled rows' inputs (controllers.convex_compiled), built once.
+        self._cores = [tuple(np.array(a, dtype=float) for a in
+                             (o._fx, o._fy, o._fex, o._fey, o._flen)) + (o.radius, o.is_disc)
+                       for o in self.obstacles]
+        self._points = np.zeros((4, 2))
+        self._rows = np.zeros((2, ROW_SIZE))
+
+    def _ring_rows(self, ring) -> list[tuple[float, tuple[float, ...]]]:
+        """Per obstacle, :func:`~controllers.convex.ring_rows_floats` of the
+        ring: compiled when numba is installed (the same floats)."""
+        if compiled_ring_rows is None:
+            points = tuple(zip(ring.xs, ring.ys))
+            return [ring_rows_floats(points, obstacle) for obstacle in self.obstacles]
+        points, out = self._points, self._rows
+        points[:, 0], points[:, 1] = ring.xs, ring.ys
+        rows = []
+        for core in self._cores:
+            compiled_ring_rows(points, *core, PARALLEL_TOL, out)
+            (h1, *w1), (h2, *w2) = out.tolist()
+            rows.append(((h1, tuple(w1)), (h2, tuple(w2))))
+        return rows
 
     def fill(self, ring, vals, upper, relaxed):
         gamma, kappa, u_max, zoh = self.gamma, self.kappa, self.u_max, self.zoh
         e_p = ring.projection_allowance
-        points = tuple(zip(ring.xs, ring.ys))
         hs: list[float] = []
         witnesses = []
-        for obstacle in self.obstacles:
-            rows = ring_rows_floats(points, obstacle)
+        for obstacle, rows in zip(self.obstacles, self._ring_rows(ring)):
             witnesses.append((rows[0][1], rows[1][1]))
             for h, (l1, l2, l3, l4, _, _, nx, ny) in rows:
                 vals += (-l1 * nx, -l1 * ny, -l2 * nx, -l2 * ny,

@@ -835,3 +835,51 @@ def test_disc_is_a_point_core() -> None:
     np.testing.assert_array_equal(contact.witnesses[0].weights, [0, 0, 0, 1])
     with pytest.raises(PolygonError, match="radius"):
         disc((0.0, 0.0), math.inf)
+
+
+# ---------------------------------------------------------------- the compiled rows
+
+
+def test_compiled_rows_equal_the_float_rows_bit_for_bit() -> None:
+    """controllers.convex_compiled.ring_rows (compiled when numba is
+    installed) against ring_rows_floats: every float equal, on random convex
+    pairs (disjoint and overlapping, inflated or not, either ring
+    orientation), discs, and rings with an edge parallel to a box face
+    (contact segments), all of which occur."""
+    from controllers.convex_compiled import ROW_SIZE, compiled_ring_rows, ring_rows
+
+    rows_of = compiled_ring_rows if compiled_ring_rows is not None else ring_rows
+    rng = np.random.default_rng(17)
+    out = np.empty((2, ROW_SIZE))
+    kinds = {"disc": 0, "segment": 0, "next feature": 0, "overlap": 0}
+    for trial in range(3000):
+        p = random_ring(rng)
+        if trial % 10 == 0:
+            obstacle = disc(tuple(rng.uniform(-3, 3, 2)), float(rng.uniform(0.3, 1.0)))
+        elif trial % 10 == 1:  # a box whose face is parallel to ring edge 0-1
+            edge = p[1] - p[0]
+            yaw = math.atan2(edge[1], edge[0])
+            normal = np.array([edge[1], -edge[0]]) / np.linalg.norm(edge)
+            if normal @ (p[0] - p.mean(axis=0)) < 0:
+                normal = -normal
+            centre = (p[0] + p[1]) / 2 + normal * (0.5 + rng.uniform(0.01, 0.3)) \
+                + edge * rng.uniform(-0.4, 0.4)
+            obstacle = convex_polygon(box(*centre, rng.uniform(0.5, 3.0), 1.0, yaw))
+        else:
+            core = convex_points(rng, int(rng.integers(3, 8)), rng.uniform(-3, 3, 2),
+                                 rng.uniform(0.3, 1.5))
+            obstacle = convex_polygon(core, float(rng.choice([0.0, 0.1, 0.18])))
+        (h1, w1), (h2, w2) = ring_rows_floats(p.tolist(), obstacle)
+        cores = [np.array(a, dtype=float) for a in
+                 (obstacle._fx, obstacle._fy, obstacle._fex, obstacle._fey, obstacle._flen)]
+        rows_of(np.ascontiguousarray(p), *cores, obstacle.radius, obstacle.is_disc,
+                PARALLEL_TOL, out)
+        assert out.tolist() == [[h1, *w1], [h2, *w2]], trial
+        if obstacle.is_disc:
+            kinds["disc"] += 1
+        elif h1 == h2 and w1 != w2 and w1[6:] == w2[6:]:
+            kinds["segment"] += 1
+        else:
+            kinds["next feature"] += 1
+        kinds["overlap"] += h1 + obstacle.radius < 0
+    assert min(kinds.values()) >= 50, kinds

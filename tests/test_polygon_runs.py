@@ -432,6 +432,7 @@ def test_edge_turning_through_parallel_with_one_witness_row_reaches_the_face(
         return (h, witnesses[0]), (h, witnesses[-1])
 
     monkeypatch.setattr(controllers.cbf_rows, "ring_rows_floats", one_witness_rows)
+    monkeypatch.setattr(controllers.cbf_rows, "compiled_ring_rows", None)  # the float path
     core = np.array([[5.0, 2.5], [6.0, 2.5], [6.0, 5.5], [5.0, 5.5]])
     p, _, scales = press_against_face(yaw, target)
     assert brute_sd(p, core).min() < 1e-9
