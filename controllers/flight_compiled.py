@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -77,6 +78,19 @@ C_KW = 9                                # 9..11: J K_w diagonal [N m s]
 C_GYRO = 12                             # 12..14: J_z - J_y, J_x - J_z, J_y - J_x [kg m^2]
 C_BINV = 15                             # 15..30: B^-1, row-major
 CONSTANTS_SIZE = 31
+
+
+class FlightLawArguments(NamedTuple):
+    """The arguments of :func:`flight_law` for one bound kernel, checked
+    (:meth:`CompiledFlightKernel.law_arguments`); shapes as documented there."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    index: np.ndarray
+    reference: np.ndarray
+    constants: np.ndarray
+    thrusts: np.ndarray
+
 
 _TINY_THRUST = 1e-12
 """Denominator floor of the saturation ratios [N] (as controllers.mixer)."""
@@ -302,34 +316,47 @@ class CompiledFlightKernel:
                                     self._thrusts)
         return self._thrusts, int(count)
 
-    def bind(self, qpos: np.ndarray, qvel: np.ndarray, qpos_index: np.ndarray,
-             qvel_index: np.ndarray, thrusts_out: np.ndarray) -> Callable[[], int]:
-        """The law on persistent state arrays, writing into ``thrusts_out``.
+    def law_arguments(self, qpos: np.ndarray, qvel: np.ndarray, qpos_index: np.ndarray,
+                      qvel_index: np.ndarray, thrusts_out: np.ndarray) -> FlightLawArguments:
+        """The compiled law's arguments on persistent state arrays, checked.
 
-        Same contract as :meth:`FastFlightKernel.bind`: ``qpos_index`` (7, N)
-        and ``qvel_index`` (6, N) address the freejoint rows; ``thrusts_out``
-        (N, 4) (e.g. a view of ``data.ctrl``) is overwritten by every call of
-        the returned callable, which returns the clip count. Valid after the
-        first :meth:`set_reference`; later references take effect at once.
-
-        The compiled code does not check bounds, so the addresses are checked
-        here, once: integers inside qpos and qvel.
+        ``qpos_index`` (7, N) and ``qvel_index`` (6, N) address the
+        freejoint rows of ``qpos`` and ``qvel``; ``thrusts_out`` (N, 4) [N]
+        (e.g. a view of ``data.ctrl``) is what the law overwrites. The
+        reference and constants are this kernel's own arrays, so later
+        :meth:`set_reference` calls take effect at once. The compiled code
+        does not check bounds, so the addresses are checked here, once:
+        integers inside qpos and qvel. Valid after the first
+        :meth:`set_reference`.
         """
         self._require_reference()
         n = self.n_vehicles
         if (np.shape(qpos_index) != (7, n) or np.shape(qvel_index) != (6, n)
                 or thrusts_out.shape != (n, 4)):
-            raise ValueError(f"CompiledFlightKernel.bind: index shapes must be (7, {n}) and "
+            raise ValueError(f"CompiledFlightKernel: index shapes must be (7, {n}) and "
                              f"(6, {n}) and thrusts_out ({n}, 4), got {np.shape(qpos_index)}, "
                              f"{np.shape(qvel_index)} and {thrusts_out.shape}")
         for name, rows, size in (("qpos_index", qpos_index, qpos.size),
                                  ("qvel_index", qvel_index, qvel.size)):
             rows = np.asarray(rows)
             if rows.dtype.kind not in "iu" or rows.min() < 0 or rows.max() >= size:
-                raise ValueError(f"CompiledFlightKernel.bind: {name} must be integers in "
+                raise ValueError(f"CompiledFlightKernel: {name} must be integers in "
                                  f"[0, {size}), got {rows.dtype} in [{rows.min()}, {rows.max()}]")
         index = np.ascontiguousarray(np.vstack((qpos_index, qvel_index)), dtype=np.int64)
-        law, reference, constants = compiled_flight_law, self._reference, self._constants
+        return FlightLawArguments(qpos, qvel, index, self._reference, self._constants,
+                                  thrusts_out)
+
+    def bind(self, qpos: np.ndarray, qvel: np.ndarray, qpos_index: np.ndarray,
+             qvel_index: np.ndarray, thrusts_out: np.ndarray) -> Callable[[], int]:
+        """The law on persistent state arrays, writing into ``thrusts_out``.
+
+        Same contract as :meth:`FastFlightKernel.bind`, arguments as
+        :meth:`law_arguments` (which checks them): every call of the returned
+        callable overwrites ``thrusts_out`` and returns the clip count.
+        """
+        qpos, qvel, index, reference, constants, thrusts_out = self.law_arguments(
+            qpos, qvel, qpos_index, qvel_index, thrusts_out)
+        law = compiled_flight_law
         # Compile now for these argument types if the warm-up's do not match
         # (e.g. a strided output), so that the first call is not a compilation.
         law.compile(tuple(numba.typeof(a) for a in (qpos, qvel, index, reference, constants,

@@ -6,7 +6,10 @@
   compiled model for the same number of steps, replaying the run's rotor
   commands open loop (:func:`replay_seconds`), so both visit the same states.
   With the compiled flight law (numba) the numpy kernel is measured too
-  (``numpy_kernel_*``), so the two can be compared in one run.
+  (``numpy_kernel_*``), and so is the period loop in Python (one mj_step call
+  per physics step, ``python_loop_*``) against the default, a period as one
+  mj_step call with the law as MuJoCo's control callback
+  (:mod:`mjsim.step_callback`), so all three can be compared in one run.
 * How many QP steps the primary solver (DAQP) left to OSQP
   (``*_qp_osqp_fallbacks`` of ``*_qp_solves``), in the kinematic run and the
   recorded physics run.
@@ -25,6 +28,7 @@ import numpy as np
 from controllers.cbf_qp import CbfQp
 from controllers.flight_compiled import flight_kernel_build, resolve_flight_kernel
 from mjsim.bench_qp import bench_qp
+from mjsim.control_period import resolve_period_loop
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
 from mjsim.physics import PhysicsOptions, Plant, run_physics
@@ -33,6 +37,11 @@ from mjsim.scenario import Scenario
 
 PHYSICS_REPEATS = 3
 """Timed (run, replay) pairs; the machine is shared, so medians are reported."""
+
+_COMPARED_KEYS = ("physics_run_wall_s", "bare_step_wall_s", "physics_overhead_ratio",
+                  "physics_overhead_us_per_step", "real_time_factor",
+                  "bare_step_real_time_factor", "qp_failures")
+"""The physics keys reported again for the other kernel and period loop."""
 
 
 def replay_seconds(scenario: Scenario, ctrl: np.ndarray) -> tuple[float, np.ndarray]:
@@ -57,15 +66,18 @@ def replay_seconds(scenario: Scenario, ctrl: np.ndarray) -> tuple[float, np.ndar
     return time.perf_counter() - start, data.qpos.copy()
 
 
-def physics_bench(scenario: Scenario, flight_kernel: str) -> dict[str, Any]:
-    """The physics run against bare ``mj_step``, one flight kernel.
+def physics_bench(scenario: Scenario, flight_kernel: str,
+                  period_loop: str = "auto") -> dict[str, Any]:
+    """The physics run against bare ``mj_step``, one flight kernel and period
+    loop (``PhysicsOptions.period_loop``).
 
     One untimed run records data.ctrl at every step; then PHYSICS_REPEATS
     interleaved pairs (closed-loop run, open-loop replay of those
     commands), each pair back to back so that both see the same machine
     load. Medians are reported, with every sample.
     """
-    options = PhysicsOptions(record_state=False, flight_kernel=flight_kernel)
+    options = PhysicsOptions(record_state=False, flight_kernel=flight_kernel,
+                             period_loop=period_loop)
     # The QP run_physics builds for these options (a different one would fly
     # another trajectory, and the replay check below would fail).
     physics_qp = CbfQp(qp_params(scenario, options.with_safety, sampled_data=options.with_safety,
@@ -85,6 +97,8 @@ def physics_bench(scenario: Scenario, flight_kernel: str) -> dict[str, Any]:
     run_median = float(np.median(runs))
     return {
         "flight_kernel": flight_kernel_build(flight_kernel),
+        "period_loop": resolve_period_loop(period_loop, resolve_flight_kernel(flight_kernel),
+                                           disturbed=False),
         "physics_run_wall_s": run_median,
         "bare_step_wall_s": float(np.median(bares)),
         "physics_steps": len(ctrl),
@@ -108,8 +122,9 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True,
     """Write ``out/bench.json`` and print it.
 
     The physics keys are those of ``flight_kernel`` (by default the one
-    ``mjsim fly`` uses). When that is the compiled law, the numpy kernel is
-    measured too, in the same process, under ``numpy_kernel_*`` keys.
+    ``mjsim fly`` uses). When that is the compiled law, the numpy kernel and
+    the compiled law in the Python period loop are measured too, in the same
+    process, under ``numpy_kernel_*`` and ``python_loop_*`` keys.
     """
     start = time.perf_counter()
     kinematic_qp = CbfQp(qp_params(scenario, with_safety=False))
@@ -122,11 +137,10 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True,
     if physics:
         results.update(physics_bench(scenario, flight_kernel))
         if resolve_flight_kernel(flight_kernel) == "compiled":
-            numpy_kernel = physics_bench(scenario, "numpy")
-            results.update({f"numpy_kernel_{key}": numpy_kernel[key] for key in (
-                "physics_run_wall_s", "bare_step_wall_s", "physics_overhead_ratio",
-                "physics_overhead_us_per_step", "real_time_factor",
-                "bare_step_real_time_factor", "qp_failures")})
+            for prefix, kernel, loop in (("python_loop", flight_kernel, "python"),
+                                         ("numpy_kernel", "numpy", "auto")):
+                other = physics_bench(scenario, kernel, loop)
+                results.update({f"{prefix}_{key}": other[key] for key in _COMPARED_KEYS})
     atomic_write_json(out / "bench.json", results)
     for key, value in results.items():
         print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")

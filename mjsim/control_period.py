@@ -16,6 +16,14 @@ it with ``mj_step2``, the others are whole ``mj_step`` calls, and
 :meth:`ControlPeriod.run` ends with the next period's ``mj_step1``. MuJoCo
 documents that split for the Euler and implicit integrators; the trajectory
 is bit for bit that of ``mj_step`` (tests/test_physics.py).
+
+With the compiled flight law and no per-step Python hook (no ``[disturbance]``
+air or sensing), the steps after the first are one ``mj_step(m, d, nstep)``
+call with the law as MuJoCo's control callback
+(:class:`mjsim.step_callback.PeriodCallback`; the run must hold it
+installed, :func:`mjsim.step_callback.installed`). It does the same work per
+step in C, ctrl log included, with the same results bit for bit
+(tests/test_control_period.py).
 """
 
 from __future__ import annotations
@@ -25,7 +33,38 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
+from controllers.flight_compiled import FlightLawArguments
 from mjsim.disturbance import Air, Sensors
+from mjsim.step_callback import PeriodCallback, callback_unsupported
+
+PERIOD_LOOPS = ("auto", "python", "callback")
+"""How a period's steps run: "python" (a loop of mj_step calls), "callback"
+(one mj_step call, the compiled law as the control callback) or "auto"
+("callback" where it can run, else "python")."""
+
+
+def resolve_period_loop(name: str, flight_kernel: str, disturbed: bool) -> str:
+    """``"python"`` or ``"callback"`` for a name of :data:`PERIOD_LOOPS`, given
+    the resolved flight kernel (``"numpy"``/``"compiled"``) and whether
+    ``[disturbance]`` air or sensing hooks run at every step.
+
+    Raises:
+        ValueError: for an unknown name, or ``"callback"`` where it cannot run.
+    """
+    if name not in PERIOD_LOOPS:
+        raise ValueError(f"period_loop: must be one of {PERIOD_LOOPS}, got {name!r}")
+    if name == "python":
+        return "python"
+    possible = flight_kernel == "compiled" and not disturbed
+    if name == "callback" and not possible:
+        raise ValueError("period_loop: 'callback' needs the compiled flight law and no "
+                         "[disturbance] air or sensing (their hooks run in Python at every "
+                         f"step); got flight kernel {flight_kernel!r}"
+                         + (", disturbances on" if disturbed else ""))
+    reason = callback_unsupported() if possible else None
+    if name == "callback" and reason is not None:
+        raise ValueError(f"period_loop: 'callback' cannot run here: {reason}")
+    return "callback" if possible and reason is None else "python"
 
 
 class ControlPeriod:
@@ -43,6 +82,10 @@ class ControlPeriod:
         sensors: the measured state, or None (the flight law reads MuJoCo's).
         ctrl_log: (periods x substeps, nu) array that receives ``data.ctrl``
             at every step, or None.
+        compiled_law: the arguments of the compiled law behind ``flight_step``
+            (``CompiledFlightKernel.law_arguments``), or None. Given, and with
+            neither air nor sensors, the period runs as one mj_step call with
+            the law as the control callback (module docstring).
 
     Attributes:
         saturated: rotor commands clipped so far (count over rotors and steps).
@@ -55,7 +98,8 @@ class ControlPeriod:
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, substeps: int,
                  flight_step: Callable[[], int], hardpoint_sites: slice | np.ndarray,
                  obstacle_geoms: set[int], moving_geoms: set[int], air: Air | None = None,
-                 sensors: Sensors | None = None, ctrl_log: np.ndarray | None = None) -> None:
+                 sensors: Sensors | None = None, ctrl_log: np.ndarray | None = None,
+                 compiled_law: FlightLawArguments | None = None) -> None:
         self.model, self.data = model, data
         self.substeps = substeps
         self.flight_step = flight_step
@@ -68,10 +112,23 @@ class ControlPeriod:
         self.steps = 0
         self.mean_force = np.zeros((0, 3)) if air is None else np.zeros_like(air.force)
         self.mean_air = np.zeros(2)
+        self.callback: PeriodCallback | None = None
+        """The period as one mj_step call, when it runs so (class docstring)."""
+        if compiled_law is not None and air is None and sensors is None:
+            self.callback = PeriodCallback(model, data, substeps, compiled_law, hardpoint_sites,
+                                           obstacle_geoms, moving_geoms, ctrl_log)
 
     def run(self, period_xy: np.ndarray) -> None:
         """Take the period's steps, writing the hardpoints' xy of the state
         each step starts from into ``period_xy`` (substeps, 4, 2) [m]."""
+        callback = self.callback
+        if callback is not None:
+            callback.run()
+            period_xy[:] = callback.period_xy
+            self.saturated, self.contact_events = callback.saturated, callback.contact_events
+            self.steps = callback.steps
+            mujoco.mj_step1(self.model, self.data)  # the next period's first half
+            return
         model, data, flight_step = self.model, self.data, self.flight_step
         site_xpos, sites = data.site_xpos, self.hardpoint_sites
         air, sensors, ctrl_log = self.air, self.sensors, self.ctrl_log

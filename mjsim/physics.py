@@ -19,6 +19,7 @@ only what the controllers read (:mod:`mjsim.disturbance`).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections import deque
@@ -38,8 +39,9 @@ from controllers.geometry import (
 )
 from controllers.vehicle import GRAVITY, QuadrotorParams
 from controllers.velocity_integral import VelocityIntegral
+from mjsim import step_callback
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
-from mjsim.control_period import ControlPeriod
+from mjsim.control_period import PERIOD_LOOPS, ControlPeriod, resolve_period_loop
 from mjsim.disturbance import Air, Sensors, hover_activation, random_streams
 from mjsim.guidance import escape_extra, escape_params, guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
@@ -73,6 +75,12 @@ class PhysicsOptions:
             step: "numpy" (``FastFlightKernel``), "compiled" (numba, the
             ``[fast]`` extra) or "auto" (compiled when numba is installed).
             The two agree to rounding; the log records which one ran.
+        period_loop: How a control period's physics steps run
+            (:data:`mjsim.control_period.PERIOD_LOOPS`): "python" (one mj_step
+            call per step), "callback" (one mj_step call per period, the
+            compiled law as MuJoCo's control callback; needs the compiled
+            kernel and no ``[disturbance]`` air or sensing) or "auto" (the
+            callback where it can run). Bit for bit the same run.
     """
 
     payload_mass: float | None = None
@@ -82,9 +90,13 @@ class PhysicsOptions:
     record_state: bool = True
     record_ctrl: bool = False
     flight_kernel: str = "auto"
+    period_loop: str = "auto"
 
     def __post_init__(self) -> None:
         resolve_flight_kernel(self.flight_kernel)  # one-line ValueError naming the value
+        if self.period_loop not in PERIOD_LOOPS:
+            raise ValueError(f"period_loop: must be one of {PERIOD_LOOPS}, "
+                             f"got {self.period_loop!r}")
 
 
 class Plant:
@@ -238,84 +250,93 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     u = np.zeros((4, 2))
     history: deque[np.ndarray] = deque(maxlen=FEEDFORWARD_WINDOW + 1)
 
-    start = time.perf_counter()
-    n = samples
-    mujoco.mj_step1(model, data)  # the first period's first half (see mjsim.control_period)
-    for k in range(samples):
-        hard = hard_log[k]
-        hard[:] = plant.hardpoints()
-        velocity = plant.hardpoint_velocities(out=vel_log[k])
-        if sensors is not None:  # the controllers see the measurement, the log keeps the truth
-            sensors.update()
-            sensors.kinematics()
-            measured_log[k] = sensors.hardpoints()
-            navigation = navigation_log[k]
-            navigation[0], navigation[1] = qpos[qpos_rows[:3]].T, qvel[qvel_rows[:3]].T
-            navigation[2], navigation[3] = sensors.position.T, sensors.velocity.T
-            velocity = sensors.hardpoint_velocities(out=measured_vel_log[k])
-            measured = measured_log[k, :, :2]
-        else:
-            measured = hard[:, :2]  # a view into the log; nothing below writes it
-        if use_reference and k > 0:
-            # Kinematic model p_dot = u for the reference, pulled toward the plant.
-            reference = project_edges(reference + u * period + anchor * (measured - reference), d,
-                                      iterations=1)
-        u_held = u
-        if use_reference:
-            qp_state = reference
-        elif lag:  # where the hardpoints will be when this command acts
-            qp_state = measured + lag * velocity[:, :2]
-        else:
-            qp_state = measured
-        result = guide.solve(qp_state, data.time)
-        u = result.u
-        goal[k] = guide.goal
-        if use_reference:
-            # Feedforward: the reference's mean velocity over the last
-            # FEEDFORWARD_WINDOW periods (the QP output itself can chatter at
-            # the control rate, which a vehicle cannot and should not follow).
-            history.append(reference.copy())
-            window = len(history) - 1
-            feedforward = (history[-1] - history[0]) / (window * period) if window else u
-            v_cmd = feedforward + tracking * (reference - measured)
-        else:
-            # u was held over the period that just ended: integrate its error.
-            v_cmd = (np.zeros((4, 2)) if result.fallback  # hover; the integral holds
-                     else integral.command(u, u_held if k > 0 else None, velocity[:, :2],
-                                           qp.barrier_rows() if options.with_safety else None))
+    period_loop = resolve_period_loop(options.period_loop, kernel_name,
+                                      disturbed=air is not None or sensors is not None)
+    if period_loop == "callback":
+        step_callback.compiled_callback()  # compiled once per process, not in the run's time
+    scope = step_callback.installed() if period_loop == "callback" else contextlib.nullcontext()
+    with scope:  # the control callback, when it runs, is set for the loop only
+        start = time.perf_counter()
+        n = samples
+        mujoco.mj_step1(model, data)  # the first period's first half (see mjsim.control_period)
+        for k in range(samples):
+            hard = hard_log[k]
+            hard[:] = plant.hardpoints()
+            velocity = plant.hardpoint_velocities(out=vel_log[k])
+            if sensors is not None:  # the controllers see the measurement, the log keeps the truth
+                sensors.update()
+                sensors.kinematics()
+                measured_log[k] = sensors.hardpoints()
+                navigation = navigation_log[k]
+                navigation[0], navigation[1] = qpos[qpos_rows[:3]].T, qvel[qvel_rows[:3]].T
+                navigation[2], navigation[3] = sensors.position.T, sensors.velocity.T
+                velocity = sensors.hardpoint_velocities(out=measured_vel_log[k])
+                measured = measured_log[k, :, :2]
+            else:
+                measured = hard[:, :2]  # a view into the log; nothing below writes it
+            if use_reference and k > 0:
+                # Kinematic model p_dot = u for the reference, pulled toward the plant.
+                reference = project_edges(reference + u * period
+                                          + anchor * (measured - reference), d, iterations=1)
+            u_held = u
+            if use_reference:
+                qp_state = reference
+            elif lag:  # where the hardpoints will be when this command acts
+                qp_state = measured + lag * velocity[:, :2]
+            else:
+                qp_state = measured
+            result = guide.solve(qp_state, data.time)
+            u = result.u
+            goal[k] = guide.goal
+            if use_reference:
+                # Feedforward: the reference's mean velocity over the last
+                # FEEDFORWARD_WINDOW periods (the QP output itself can chatter at
+                # the control rate, which a vehicle cannot and should not follow).
+                history.append(reference.copy())
+                window = len(history) - 1
+                feedforward = (history[-1] - history[0]) / (window * period) if window else u
+                v_cmd = feedforward + tracking * (reference - measured)
+            else:
+                # u was held over the period that just ended: integrate its error.
+                v_cmd = (np.zeros((4, 2)) if result.fallback  # hover; the integral holds
+                         else integral.command(u, u_held if k > 0 else None, velocity[:, :2],
+                                               qp.barrier_rows() if options.with_safety else None))
 
-        t[k] = data.time
-        u_log[k], cmd_log[k], slack[k] = u, v_cmd, result.slack
-        zoh_log[k], relaxed_log[k] = result.zoh_scale, result.relaxed
-        if use_reference:
-            ref_log[k] = reference
-        if options.record_state:
-            qpos_log[k] = qpos
-        if result.fallback:
-            fallback[k] = True
-            if len(events) < MAX_LOGGED_EVENTS:
-                events.append(f"t={data.time:.3f} s: QP {result.status}; fallback u = 0")
-        if k == samples - 1:
-            break
-        kernel.set_reference(v_cmd, z_ref)
-        if control_period is None:
-            state = (qpos, qvel) if sensors is None else (sensors.qpos, sensors.qvel)
-            control_period = ControlPeriod(
-                model, data, substeps, kernel.bind(*state, qpos_rows, qvel_rows, rotor_ctrl),
-                hardpoint_sites, {int(g_) for g_ in ids.obstacle_geoms},
-                {int(g_) for g_ in np.concatenate([ids.vehicle_geoms.ravel(), ids.boom_geoms])},
-                air=air, sensors=sensors, ctrl_log=ctrl_log)
-        control_period.run(step_xy[k])
-        if air is not None:
-            air_log[k], drag_log[k] = control_period.mean_air, control_period.mean_force
-        problems = plant.warnings()
-        if problems or not math.isfinite(qpos.sum()):  # NaN and inf propagate into the sum
-            unstable = True
-            # MuJoCo resets data after a bad acceleration, so name the period instead.
-            events.append(f"t={t[k]:.3f}..{t[k] + period:.3f} s: simulation unstable: "
-                          + ("; ".join(problems) or "non-finite state"))
-            n = k + 1  # samples 0..k were logged before the bad steps
-            break
+            t[k] = data.time
+            u_log[k], cmd_log[k], slack[k] = u, v_cmd, result.slack
+            zoh_log[k], relaxed_log[k] = result.zoh_scale, result.relaxed
+            if use_reference:
+                ref_log[k] = reference
+            if options.record_state:
+                qpos_log[k] = qpos
+            if result.fallback:
+                fallback[k] = True
+                if len(events) < MAX_LOGGED_EVENTS:
+                    events.append(f"t={data.time:.3f} s: QP {result.status}; fallback u = 0")
+            if k == samples - 1:
+                break
+            kernel.set_reference(v_cmd, z_ref)
+            if control_period is None:
+                state = (qpos, qvel) if sensors is None else (sensors.qpos, sensors.qvel)
+                bound = (*state, qpos_rows, qvel_rows, rotor_ctrl)
+                moving = np.concatenate([ids.vehicle_geoms.ravel(), ids.boom_geoms])
+                control_period = ControlPeriod(
+                    model, data, substeps, kernel.bind(*bound), hardpoint_sites,
+                    {int(g_) for g_ in ids.obstacle_geoms}, {int(g_) for g_ in moving},
+                    air=air, sensors=sensors, ctrl_log=ctrl_log,
+                    compiled_law=kernel.law_arguments(*bound) if period_loop == "callback"
+                    else None)
+            control_period.run(step_xy[k])
+            if air is not None:
+                air_log[k], drag_log[k] = control_period.mean_air, control_period.mean_force
+            problems = plant.warnings()
+            if problems or not math.isfinite(qpos.sum()):  # NaN and inf propagate into the sum
+                unstable = True
+                # MuJoCo resets data after a bad acceleration, so name the period instead.
+                events.append(f"t={t[k]:.3f}..{t[k] + period:.3f} s: simulation unstable: "
+                              + ("; ".join(problems) or "non-finite state"))
+                n = k + 1  # samples 0..k were logged before the bad steps
+                break
     wall = time.perf_counter() - start
     p_log[:n] = hard_log[:n, :, :2]
     if not use_reference:  # the QP saw the hardpoints, as measured
