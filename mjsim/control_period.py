@@ -19,10 +19,11 @@ is bit for bit that of ``mj_step`` (tests/test_physics.py).
 
 With the compiled flight law and no per-step Python hook (no ``[disturbance]``
 air or sensing), the steps after the first are one ``mj_step(m, d, nstep)``
-call with the law as MuJoCo's control callback
-(:class:`mjsim.step_callback.PeriodCallback`; the run must hold it
+call with the law as MuJoCo's control callback, and the first one's law is
+the same compiled step called once from Python before ``mj_step2``
+(:class:`mjsim.step_callback.PeriodCallback`; the run must hold the callback
 installed, :func:`mjsim.step_callback.installed`). It does the same work per
-step in C, ctrl log included, with the same results bit for bit
+step in compiled code, ctrl log included, with the same results bit for bit
 (tests/test_control_period.py).
 """
 
