@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections import deque
 from dataclasses import dataclass
 
 import mujoco
@@ -34,9 +33,9 @@ from controllers.flight import FlightController, FlightGains
 from controllers.flight_compiled import make_flight_kernel, resolve_flight_kernel
 from controllers.geometry import (
     lambda_points_batch,
-    project_edges,
     shape_barrier,
 )
+from controllers.guidance_input import GuidanceInput
 from controllers.vehicle import GRAVITY, QuadrotorParams
 from controllers.velocity_integral import VelocityIntegral
 from mjsim import step_callback
@@ -48,9 +47,6 @@ from mjsim.kinematic import MAX_LOGGED_EVENTS
 from mjsim.metrics import obstacle_clearances
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
-
-FEEDFORWARD_WINDOW = 5
-"""Control periods over which the reference velocity is averaged (50 ms)."""
 
 _WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
              mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_INERTIA,
@@ -246,9 +242,9 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         drag_log = np.zeros((samples, 4, 3))
     control_period: ControlPeriod | None = None  # bound after the first set_reference
     rotor_ctrl = plant.rotor_ctrl_view()
-    reference = plant.hardpoints()[:, :2].copy()
-    u = np.zeros((4, 2))
-    history: deque[np.ndarray] = deque(maxlen=FEEDFORWARD_WINDOW + 1)
+    command = GuidanceInput(guide, period, d, plant.hardpoints()[:, :2], use_reference=use_reference,
+                            lag=lag, anchor=anchor, tracking=tracking, integral=integral,
+                            barrier_rows=qp.barrier_rows if options.with_safety else None)
 
     period_loop = resolve_period_loop(options.period_loop, kernel_name,
                                       disturbed=air is not None or sensors is not None)
@@ -274,39 +270,15 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                 measured = measured_log[k, :, :2]
             else:
                 measured = hard[:, :2]  # a view into the log; nothing below writes it
-            if use_reference and k > 0:
-                # Kinematic model p_dot = u for the reference, pulled toward the plant.
-                reference = project_edges(reference + u * period
-                                          + anchor * (measured - reference), d, iterations=1)
-            u_held = u
-            if use_reference:
-                qp_state = reference
-            elif lag:  # where the hardpoints will be when this command acts
-                qp_state = measured + lag * velocity[:, :2]
-            else:
-                qp_state = measured
-            result = guide.solve(qp_state, data.time)
+            result, v_cmd = command.step(measured, velocity, data.time)
             u = result.u
             goal[k] = guide.goal
-            if use_reference:
-                # Feedforward: the reference's mean velocity over the last
-                # FEEDFORWARD_WINDOW periods (the QP output itself can chatter at
-                # the control rate, which a vehicle cannot and should not follow).
-                history.append(reference.copy())
-                window = len(history) - 1
-                feedforward = (history[-1] - history[0]) / (window * period) if window else u
-                v_cmd = feedforward + tracking * (reference - measured)
-            else:
-                # u was held over the period that just ended: integrate its error.
-                v_cmd = (np.zeros((4, 2)) if result.fallback  # hover; the integral holds
-                         else integral.command(u, u_held if k > 0 else None, velocity[:, :2],
-                                               qp.barrier_rows() if options.with_safety else None))
 
             t[k] = data.time
             u_log[k], cmd_log[k], slack[k] = u, v_cmd, result.slack
             zoh_log[k], relaxed_log[k] = result.zoh_scale, result.relaxed
             if use_reference:
-                ref_log[k] = reference
+                ref_log[k] = command.reference
             if options.record_state:
                 qpos_log[k] = qpos
             if result.fallback:

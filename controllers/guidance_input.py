@@ -1,0 +1,118 @@
+"""What the QP sees and what the vehicles are told, once per control sample.
+
+On a plant the QP's state and its output are not the plant's (the paper's
+Assumption 1 makes them so). :class:`GuidanceInput` is the physics runner's
+answer, one call per control sample, in the two realizations of
+``safety.guidance_input`` (README, "Physics plant"):
+
+- ``"measured"`` (the default, and ``--paper-exact``): the QP runs on the
+  measured hardpoints p [m], or with ``lag`` = tau > 0 on where they will
+  be when the command acts, p + tau v (lag compensation); the velocity
+  command is the QP output u plus the integral action on u - v of
+  :class:`~controllers.velocity_integral.VelocityIntegral` (hover, v = 0,
+  when the QP fell back).
+- ``"reference"``: the QP runs on a kinematic reference formation r,
+  started on the hardpoints and advanced as r <- Pi(r + T u + a (p - r))
+  (the paper's p_dot = u, pulled toward the plant with gain a = ``anchor``
+  = anchor_bandwidth T, and projected back onto the ring's edge lengths by
+  one Gauss-Newton step Pi); the command is the reference's mean velocity
+  over the last :data:`FEEDFORWARD_WINDOW` periods plus ``tracking``
+  (r - p).
+
+No MuJoCo here: the runner passes the measured state in and the command out.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from controllers.cbf_qp import QpResult
+from controllers.geometry import project_edges
+from controllers.velocity_integral import VelocityIntegral
+
+FEEDFORWARD_WINDOW = 5
+"""Control periods over which the reference velocity is averaged (50 ms at 100 Hz)."""
+
+
+class Guide(Protocol):
+    """The QP layer (:class:`~controllers.escape.EscapeGuidance` or ``PlainGuidance``)."""
+
+    goal: tuple[float, float]
+
+    def solve(self, p: np.ndarray, time: float) -> QpResult: ...
+
+
+class GuidanceInput:
+    """The QP's state and the velocity command at each control sample.
+
+    Args:
+        guide: the QP layer; ``guide.solve(p, time)`` gives u, (4, 2) [m/s].
+        period: control period T [s].
+        edge_length: d [m], for the reference's projection.
+        start: the hardpoints' xy at t = 0, (4, 2) [m] (the reference starts there).
+        use_reference: the ``"reference"`` realization (else ``"measured"``).
+        lag: tau [s] of the lag compensation (measured only; 0: none).
+        anchor: a = anchor_bandwidth T [-], the reference's pull toward the plant.
+        tracking: position gain of the reference realization [1/s].
+        integral: the velocity integral (measured only).
+        barrier_rows: the QP's barrier rows after a solve, for the integral's
+            barrier check, or None (no check).
+    """
+
+    def __init__(self, guide: Guide, period: float, edge_length: float, start: np.ndarray, *,
+                 use_reference: bool, lag: float, anchor: float, tracking: float,
+                 integral: VelocityIntegral,
+                 barrier_rows: Callable[[], tuple[np.ndarray, np.ndarray]] | None) -> None:
+        self.guide, self.period, self.edge_length = guide, period, edge_length
+        self.use_reference, self.lag, self.anchor, self.tracking = (use_reference, lag, anchor,
+                                                                    tracking)
+        self.integral, self.barrier_rows = integral, barrier_rows
+        self.reference = np.array(start, dtype=float)
+        """The reference formation r, (4, 2) [m] (the reference realization)."""
+        self._u = np.zeros((4, 2))  # the input held over the period that just ended
+        self._history: deque[np.ndarray] = deque(maxlen=FEEDFORWARD_WINDOW + 1)
+        self._first = True
+
+    def step(self, measured: np.ndarray, velocity: np.ndarray, time: float
+             ) -> tuple[QpResult, np.ndarray]:
+        """One control sample.
+
+        Args:
+            measured: the hardpoints' xy as the controllers see them, (4, 2) [m].
+            velocity: their velocities, (4, 3) or (4, 2) [m/s] (xy used).
+            time: [s].
+        Returns:
+            (the QP's result, the velocity command (4, 2) [m/s]).
+        """
+        first, u_held = self._first, self._u
+        self._first = False
+        if self.use_reference:
+            if not first:  # p_dot = u for the reference, pulled toward the plant
+                self.reference = project_edges(
+                    self.reference + u_held * self.period
+                    + self.anchor * (measured - self.reference), self.edge_length, iterations=1)
+            qp_state = self.reference
+        elif self.lag:  # where the hardpoints will be when this command acts
+            qp_state = measured + self.lag * velocity[:, :2]
+        else:
+            qp_state = measured
+        result = self.guide.solve(qp_state, time)
+        u = self._u = result.u
+        if self.use_reference:
+            # Feedforward: the reference's mean velocity over the last
+            # FEEDFORWARD_WINDOW periods (the QP output itself can chatter at
+            # the control rate, which a vehicle cannot and should not follow).
+            history = self._history
+            history.append(self.reference.copy())
+            window = len(history) - 1
+            feedforward = (history[-1] - history[0]) / (window * self.period) if window else u
+            return result, feedforward + self.tracking * (self.reference - measured)
+        if result.fallback:  # hover; the integral holds
+            return result, np.zeros((4, 2))
+        # u was held over the period that just ended: integrate its error.
+        rows = self.barrier_rows() if self.barrier_rows is not None else None
+        return result, self.integral.command(u, None if first else u_held, velocity[:, :2], rows)
