@@ -33,9 +33,9 @@ class StubGuide:
 
 
 def _input(guide, **kwargs):
-    settings = dict(use_reference=False, lag=0.0, anchor=0.0, tracking=4.0,
-                    integral=VelocityIntegral(0.0, 0.5, T, command_limit=1.0),
-                    barrier_rows=None)
+    settings = {"use_reference": False, "lag": 0.0, "anchor": 0.0, "tracking": 4.0,
+                "integral": VelocityIntegral(0.0, 0.5, T, command_limit=1.0),
+                "barrier_rows": None}
     settings.update(kwargs)
     return GuidanceInput(guide, T, 2.0, SQUARE, **settings)
 
@@ -44,7 +44,7 @@ def test_measured_input_with_lag_sees_the_predicted_hardpoints():
     guide = StubGuide()
     command = _input(guide, lag=0.08)
     velocity = np.tile([0.5, 0.25, -1.0], (4, 1))
-    result, v_cmd = command.step(SQUARE, velocity, 0.0)
+    _, v_cmd = command.step(SQUARE, velocity, 0.0)
     np.testing.assert_allclose(guide.seen[0], SQUARE + 0.08 * velocity[:, :2], atol=1e-15)
     np.testing.assert_array_equal(v_cmd, U)  # no integral gain: the command is u
 
