@@ -31,10 +31,6 @@ from controllers.cbf_qp import CbfQp
 from controllers.escape import EscapeGuidance, PlainGuidance
 from controllers.flight import FlightController, FlightGains
 from controllers.flight_compiled import make_flight_kernel, resolve_flight_kernel
-from controllers.geometry import (
-    lambda_points_batch,
-    shape_barrier,
-)
 from controllers.guidance_input import GuidanceInput
 from controllers.vehicle import GRAVITY, QuadrotorParams
 from controllers.velocity_integral import VelocityIntegral
@@ -44,7 +40,7 @@ from mjsim.control_period import PERIOD_LOOPS, ControlPeriod, resolve_period_loo
 from mjsim.disturbance import Air, Sensors, hover_activation, random_streams
 from mjsim.guidance import escape_extra, escape_params, guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
-from mjsim.metrics import obstacle_clearances
+from mjsim.physics_log import PhysicsSamples
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
@@ -188,8 +184,6 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     substeps = scenario.control_substeps
     period = 1.0 / scenario.guidance.control_rate
     samples = int(round(duration * scenario.guidance.control_rate)) + 1
-    centers, radii = scenario.obstacle_centers, scenario.obstacle_radii
-    m_obs = len(scenario.obstacles)
     d = scenario.edge_length
     g = scenario.guidance
     z_ref = np.full(4, scenario.formation.altitude + plant.params.hardpoint_offset)
@@ -202,28 +196,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                                 scenario.flight.velocity_integral_limit, period,
                                 command_limit=g.u_max)
 
-    t = np.zeros(samples)
-    p_log = np.zeros((samples, 4, 2))
-    u_log = np.zeros((samples, 4, 2))
-    cmd_log = np.zeros((samples, 4, 2))
-    ref_log = np.zeros((samples, 4, 2))
-    h_obs = np.zeros((samples, m_obs))
-    h_shape = np.zeros(samples)
-    lam = np.zeros((samples, m_obs, 2))
-    slack = np.zeros((samples, 2))
-    goal = np.zeros((samples, 2))
-    fallback = np.zeros(samples, dtype=bool)
-    zoh_log = np.ones(samples)
-    relaxed_log = np.zeros(samples, dtype=bool)
-    hard_log = np.zeros((samples, 4, 3))
-    # The hardpoints' xy at every physics step, for the clearance between
-    # samples: after each mj_step, site_xpos holds the state that step
-    # started from, so a period's substeps see its states 0 .. substeps - 1.
-    step_xy = np.zeros((max(samples - 1, 0), substeps, 4, 2))
     hardpoint_sites = _as_slice(np.asarray(ids.hardpoint_sites))  # a view per step, not a copy
-    vel_log = np.zeros((samples, 4, 3))
-    qpos_log = np.zeros((samples if options.record_state else 0, model.nq))
-    ctrl_log = (np.zeros(((samples - 1) * substeps, model.nu)) if options.record_ctrl else None)
     events: list[str] = []
     unstable = False
     qpos, qvel = data.qpos, data.qvel
@@ -233,13 +206,10 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     qpos_rows = (ids.qpos_adr[:, None] + np.arange(7)).T.copy()  # pos xyz + quat wxyz
     qvel_rows = (ids.qvel_adr[:, None] + np.arange(6)).T.copy()  # lin. world + ang. body
     air, sensors = _disturbances(scenario, plant, qpos_rows, qvel_rows)
-    if sensors is not None:
-        measured_log = np.zeros((samples, 4, 3))
-        measured_vel_log = np.zeros((samples, 4, 3))
-        navigation_log = np.zeros((samples, 4, 4, 3))  # true pos, true vel, seen pos, seen vel
-    if air is not None:
-        air_log = np.zeros((samples, 2))
-        drag_log = np.zeros((samples, 4, 3))
+    log = PhysicsSamples.allocate(samples, substeps, model.nq, model.nu,
+                                  record_state=options.record_state,
+                                  record_ctrl=options.record_ctrl, sensing=sensors is not None,
+                                  air=air is not None)
     control_period: ControlPeriod | None = None  # bound after the first set_reference
     rotor_ctrl = plant.rotor_ctrl_view()
     command = GuidanceInput(guide, period, d, plant.hardpoints()[:, :2], use_reference=use_reference,
@@ -256,33 +226,31 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         n = samples
         mujoco.mj_step1(model, data)  # the first period's first half (see mjsim.control_period)
         for k in range(samples):
-            hard = hard_log[k]
+            hard = log.hardpoints[k]
             hard[:] = plant.hardpoints()
-            velocity = plant.hardpoint_velocities(out=vel_log[k])
+            velocity = plant.hardpoint_velocities(out=log.velocity[k])
             if sensors is not None:  # the controllers see the measurement, the log keeps the truth
                 sensors.update()
                 sensors.kinematics()
-                measured_log[k] = sensors.hardpoints()
-                navigation = navigation_log[k]
+                log.measured[k] = sensors.hardpoints()
+                navigation = log.navigation[k]  # true pos, true vel, seen pos, seen vel
                 navigation[0], navigation[1] = qpos[qpos_rows[:3]].T, qvel[qvel_rows[:3]].T
                 navigation[2], navigation[3] = sensors.position.T, sensors.velocity.T
-                velocity = sensors.hardpoint_velocities(out=measured_vel_log[k])
-                measured = measured_log[k, :, :2]
+                velocity = sensors.hardpoint_velocities(out=log.measured_velocity[k])
+                measured = log.measured[k, :, :2]
             else:
                 measured = hard[:, :2]  # a view into the log; nothing below writes it
             result, v_cmd = command.step(measured, velocity, data.time)
-            u = result.u
-            goal[k] = guide.goal
-
-            t[k] = data.time
-            u_log[k], cmd_log[k], slack[k] = u, v_cmd, result.slack
-            zoh_log[k], relaxed_log[k] = result.zoh_scale, result.relaxed
+            log.goal[k] = guide.goal
+            log.t[k] = data.time
+            log.u[k], log.v_cmd[k], log.slack[k] = result.u, v_cmd, result.slack
+            log.zoh_scale[k], log.relaxed[k] = result.zoh_scale, result.relaxed
             if use_reference:
-                ref_log[k] = command.reference
+                log.reference[k] = command.reference
             if options.record_state:
-                qpos_log[k] = qpos
+                log.qpos[k] = qpos
             if result.fallback:
-                fallback[k] = True
+                log.fallback[k] = True
                 if len(events) < MAX_LOGGED_EVENTS:
                     events.append(f"t={data.time:.3f} s: QP {result.status}; fallback u = 0")
             if k == samples - 1:
@@ -295,80 +263,46 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                 control_period = ControlPeriod(
                     model, data, substeps, kernel.bind(*bound), hardpoint_sites,
                     {int(g_) for g_ in ids.obstacle_geoms}, {int(g_) for g_ in moving},
-                    air=air, sensors=sensors, ctrl_log=ctrl_log,
+                    air=air, sensors=sensors, ctrl_log=log.ctrl,
                     compiled_law=kernel.law_arguments(*bound) if period_loop == "callback"
                     else None)
-            control_period.run(step_xy[k])
+            control_period.run(log.step_xy[k])
             if air is not None:
-                air_log[k], drag_log[k] = control_period.mean_air, control_period.mean_force
+                log.air[k], log.drag[k] = control_period.mean_air, control_period.mean_force
             problems = plant.warnings()
             if problems or not math.isfinite(qpos.sum()):  # NaN and inf propagate into the sum
                 unstable = True
                 # MuJoCo resets data after a bad acceleration, so name the period instead.
-                events.append(f"t={t[k]:.3f}..{t[k] + period:.3f} s: simulation unstable: "
-                              + ("; ".join(problems) or "non-finite state"))
+                events.append(f"t={log.t[k]:.3f}..{log.t[k] + period:.3f} s: simulation "
+                              "unstable: " + ("; ".join(problems) or "non-finite state"))
                 n = k + 1  # samples 0..k were logged before the bad steps
                 break
     wall = time.perf_counter() - start
-    p_log[:n] = hard_log[:n, :, :2]
-    if not use_reference:  # the QP saw the hardpoints, as measured
-        ref_log[:n] = p_log[:n] if sensors is None else measured_log[:n, :, :2]
-    if fallback.sum() > len([e for e in events if "QP" in e]):
-        events.append(f"... {int(fallback.sum())} QP fallbacks in total")
+    fallbacks = int(log.fallback[:n].sum())
+    if fallbacks > len([e for e in events if "QP" in e]):
+        events.append(f"... {fallbacks} QP fallbacks in total")
     escape_record, escape_events = escape_extra(guide, escape is not None)
     events += escape_events
-
-    # Barriers on the measured state, after the run (vectorized over samples).
-    measured_lam = lambda_points_batch(p_log[:n], centers)
-    h_obs[:n] = measured_lam.distances - radii
-    lam[:n] = measured_lam.points
-    d13 = np.linalg.norm(p_log[:n, 0] - p_log[:n, 2], axis=1)
-    h_shape[:n] = shape_barrier(d13, g.delta_min, g.delta_max)
-
     steps_done = max(1, (n - 1) * substeps)
     saturated = control_period.saturated if control_period is not None else 0
-    contact_events = control_period.contact_events if control_period is not None else 0
-    step_clearance = _step_clearance(step_xy[: n - 1], hard_log[n - 1, :, :2], scenario)
     extra = {
-        "hardpoints": hard_log[:n],
-        "step_clearance": step_clearance,
-        "velocity": vel_log[:n],
-        "v_cmd": cmd_log[:n],
-        "reference": ref_log[:n],
         "rotor_saturation_fraction": np.array(saturated / (steps_done * 16.0)),
-        "collisions": np.array(contact_events),
+        "collisions": np.array(control_period.contact_events if control_period else 0),
         "unstable": np.array(int(unstable)),
         "payload_mass_kg": np.array(plant.payload_mass),
         "altitude_ref_m": np.array(scenario.formation.altitude),
         "compensation": np.array(compensation),
         "with_safety": np.array(int(options.with_safety)),
         "guidance": np.array(guidance_name(paper_exact=not options.with_safety)),
-        "zoh_scale": zoh_log[:n],
-        "qp_relaxed": relaxed_log[:n],
         "guidance_input": np.array("reference" if use_reference else "measured"),
         "flight_kernel": np.array(kernel_name),
-        "clf_target": goal[:n],
         **escape_record,
     }
-    if options.record_state:
-        extra["qpos"] = qpos_log[:n]
-    if sensors is not None:
-        extra["measured_hardpoints"] = measured_log[:n]
-        extra["measured_velocity"] = measured_vel_log[:n]
-        for i, name in enumerate(("vehicle_position", "vehicle_velocity",
-                                  "measured_vehicle_position", "measured_vehicle_velocity")):
-            extra[name] = navigation_log[:n, i]
-    if air is not None:  # per period, averaged over its physics steps; the last row is 0
-        extra["air_velocity"] = air_log[:n]
-        extra["drag_force"] = drag_log[:n]
-    if ctrl_log is not None:
-        extra["ctrl"] = ctrl_log[:control_period.steps if control_period is not None else 0]
+    if options.record_ctrl:
         extra["final_qpos"] = qpos.copy()
-    return RunLog(
-        mode="physics", t=t[:n], p=p_log[:n], u=u_log[:n], h_obstacle=h_obs[:n],
-        h_shape=h_shape[:n], lambda_point=lam[:n], slack=slack[:n], qp_fallback=fallback[:n],
-        extra=extra, events=events, wall_time_s=wall,
-    )
+    return log.run_log(n, scenario, use_reference=use_reference, extra=extra, events=events,
+                       ctrl_steps=control_period.steps if control_period is not None else 0,
+                       wall_time_s=wall)
 
 
 def _disturbances(scenario: Scenario, plant: Plant, qpos_rows: np.ndarray,
@@ -398,15 +332,3 @@ def _as_slice(index: np.ndarray) -> slice | np.ndarray:
             index, np.arange(index[0], index[0] + step * index.size, step)):
         return slice(int(index[0]), int(index[0]) + step * (index.size - 1) + 1, step)
     return index
-
-
-def _step_clearance(step_xy: np.ndarray, final_xy: np.ndarray, scenario: Scenario) -> np.ndarray:
-    """Payload clearance (signed distance between the hardpoint polygon and
-    the obstacle) per obstacle, discs then polygons
-    (:func:`mjsim.metrics.obstacle_clearances`), minimum over each period's
-    physics steps, (periods + 1, M) [m]; the last row is the final state."""
-    periods, substeps = step_xy.shape[:2]
-    every = obstacle_clearances(step_xy.reshape(-1, 4, 2), scenario)  # (periods substeps, M)
-    per_period = every.reshape(periods, substeps, -1).min(axis=1)
-    final = obstacle_clearances(final_xy[None], scenario)
-    return np.concatenate([per_period, final], axis=0)

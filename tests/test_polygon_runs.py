@@ -547,7 +547,7 @@ def test_cli_prints_scenario_notes(tmp_path: Path, capsys: pytest.CaptureFixture
 def test_physics_step_clearance_covers_polygons() -> None:
     """The per-physics-step clearance (minimum over each period's steps, then the
     final state) over discs then polygons, against the brute force."""
-    from mjsim.physics import _step_clearance
+    from mjsim.physics_log import step_clearance
 
     s = scenario([{"type": "box", "center": [6.0, 4.0], "size": [1.0, 0.6], "yaw": 0.3},
                   {"center": [6.0, 8.0], "radius": 0.5}], 1.0)
@@ -556,7 +556,7 @@ def test_physics_step_clearance_covers_polygons() -> None:
     step_xy = np.array(near_states(rng, np.array(s.polygon_obstacles[0].vertices),
                                    periods * substeps, 0.0, 1.0)).reshape(periods, substeps, 4, 2)
     final = step_xy[-1, -1] + 0.01
-    clear = _step_clearance(step_xy, final, s)
+    clear = step_clearance(step_xy, final, s)
     core = np.array(s.polygon_obstacles[0].vertices)
     every = brute_sd(step_xy.reshape(-1, 4, 2), core).reshape(periods, substeps)
     expected_box = np.r_[every.min(1), brute_sd(final, core)]
