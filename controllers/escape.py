@@ -49,10 +49,16 @@ cut off, the wall is refused and every replan returns the route through the
 same gap (measured on a box field: five replans from within 5 cm of each
 other, each the same 5.4 m route). So a wall refused because the centroid is
 within c_hard + 2 s of it (s: the grid cell) is tried again from the last
-point of the flown centroid path that far from it. When the target is
-reachable from there with the wall, the wall is kept and the route starts by
-retracing the flown path back to that point (a path the formation has
-already flown safely), then goes on the route planned from it.
+point q of the flown centroid path that is out of the gap: q at least
+c_hard + 2 s from the wall, and the formation translated there (its
+vertices p_k - c + q) out of the gap too, every vertex at least s on q's
+side of the line through the two obstacle centres or beside the segment
+between them (its far vertex may be deep in the gap when the centroid is
+not). When the target is reachable from q with the wall, the wall is kept
+and the layer first retraces the flown path toward q (a path the formation
+has already flown safely), with the CLF target on it, and follows the route
+planned from q as soon as the formation itself is out of the gap (or the
+centroid within 2 s of q).
 
 **Unreachable.** Before the first step the route planner is asked whether
 the target can be reached at all with the least inradius of any admissible
@@ -256,6 +262,10 @@ class EscapeGuidance:
         self._backout: tuple[list[tuple[float, float]], float] | None = None
         """(the flown points to retrace, from the centroid back, and their
         length [m]) when the last wall refusal was resolved by backing out."""
+        self._onward: np.ndarray | None = None
+        """The route on from the back-out point, (K, 2) [m], while the retrace is flown."""
+        self._gap: tuple[np.ndarray, np.ndarray] | None = None
+        """The obstacle centres (2,) [m] across the gap backed out of."""
 
     # ------------------------------------------------------------ planning
 
@@ -272,44 +282,54 @@ class EscapeGuidance:
             self._grid = grid
         return grid
 
-    def _close_gaps(self, centroid: np.ndarray, obstacles: list[int]) -> None:
+    def _close_gaps(self, centroid: np.ndarray, obstacles: list[int],
+                    ring: np.ndarray | None) -> None:
         """Wall off the gaps between the obstacles that held the formation, so
         the next route goes around them; the gaps nearest the target first,
         and a wall only when the target stays reachable with it (the gap the
         formation came in by, in a pocket of three, stays open: it is the
         way back out). A wall refused because the centroid sits on it is
-        tried again from a point of the flown path (:meth:`_backout_point`).
+        tried again from a point of the flown path out of the gap, for the
+        formation ``ring`` (4, 2) [m] as it is (:meth:`_backout_point`).
         Walls only ever add, so the layer cannot loop."""
         self._backout = None
         grid = self._grid_for(centroid)
         walls = []
         for a in range(len(obstacles)):
             for b in range(a + 1, len(obstacles)):
-                wall = gap_obstacle(self.obstacles[obstacles[a]], self.obstacles[obstacles[b]])
+                first, second = self.obstacles[obstacles[a]], self.obstacles[obstacles[b]]
+                wall = gap_obstacle(first, second)
                 if wall is not None:
                     middle = np.mean(wall.array, axis=0)
-                    walls.append((float(np.linalg.norm(middle - self.target)), wall))
+                    ends = (np.mean(first.array, axis=0), np.mean(second.array, axis=0))
+                    walls.append((float(np.linalg.norm(middle - self.target)), wall, ends))
         near = self.hard_clearance + 2.0 * self._settings.resolution
+        offsets = None if ring is None else ring - centroid  # the vertices about the centroid
         start = centroid
-        for _, wall in sorted(walls, key=lambda item: item[0]):
+        for _, wall, ends in sorted(walls, key=lambda item: item[0]):
             walled = grid.adding(wall)
             if reachable(walled, start, self.target, self.hard_clearance):
                 grid = walled
                 self._walls.append(wall)
             elif self._backout is None and float(point_distances(start, wall)) < near:
-                backout = self._backout_point(walled, wall, near)
+                backout = self._backout_point(walled, wall, ends, near, offsets)
                 if backout is not None:
                     grid = walled
                     self._walls.append(wall)
                     self._backout = backout
+                    self._gap = ends
                     start = np.array(backout[0][-1])
         self._grid = grid
 
-    def _backout_point(self, walled: ClearanceGrid, wall: ConvexObstacle, near: float
+    def _backout_point(self, walled: ClearanceGrid, wall: ConvexObstacle,
+                       ends: tuple[np.ndarray, np.ndarray], near: float,
+                       offsets: np.ndarray | None
                        ) -> tuple[list[tuple[float, float]], float] | None:
-        """The flown path back from the centroid to its last point at least
-        ``near`` [m] from ``wall`` from which the target is reachable in
-        ``walled``, within ``max_backout`` of path; None when there is none.
+        """The flown path back from the centroid to its last point q at least
+        ``near`` [m] from ``wall``, with the ring ``offsets`` (4, 2) [m]
+        about q out of the gap between ``ends`` (:meth:`_out_of_gap`; None:
+        not checked), from which the target is reachable in ``walled``,
+        within ``max_backout`` of path; None when there is none.
         Returns (the points, centroid first; the path's length [m])."""
         flown = self._flown
         points = [flown[-1]]
@@ -326,17 +346,33 @@ class EscapeGuidance:
             if not np.all((q >= low) & (q <= high)):
                 return None
             if (float(point_distances(q, wall)) >= near
+                    and (offsets is None or self._out_of_gap(offsets + q, ends, q))
                     and reachable(walled, q, self.target, self.hard_clearance)):
                 return points, length
         return None
 
-    def _plan(self, centroid: np.ndarray) -> Route | None:
-        """The route from the centroid: straight from it, or, after backing
-        out, along the flown path to the back-out point and on from there."""
+    def _out_of_gap(self, points: np.ndarray, ends: tuple[np.ndarray, np.ndarray],
+                    side_of: np.ndarray) -> bool:
+        """Whether every point (K, 2) [m] is at least s on ``side_of``'s side
+        of the line through ``ends`` or beside the segment between them."""
+        a, b = ends
+        along = b - a
+        normal = np.array([-along[1], along[0]]) / np.linalg.norm(along)
+        side = 1.0 if float(normal @ (side_of - a)) >= 0.0 else -1.0
+        t = (points - a) @ along / float(along @ along)
+        inward = side * ((points - a) @ normal)
+        return bool(np.all((inward >= self._settings.resolution) | (t < 0.0) | (t > 1.0)))
+
+    def _plan(self, centroid: np.ndarray) -> tuple[Route, np.ndarray | None] | None:
+        """The route from the centroid, and the retrace that comes first:
+        (the route straight from it, None), or after backing out (the flown
+        path to the back-out point and the route on from there, the
+        retrace's points (K, 2) [m]); None when there is no route."""
         if self._backout is None:
-            return plan_route(self._grid_for(centroid), centroid, self.target,
-                              self.hard_clearance, self.preferred_clearance,
-                              self._settings.detour_weight)
+            route = plan_route(self._grid_for(centroid), centroid, self.target,
+                               self.hard_clearance, self.preferred_clearance,
+                               self._settings.detour_weight)
+            return None if route is None else (route, None)
         retrace, _ = self._backout
         grid = self._grid  # covers the back-out point: it is on the flown path near the centroid
         onward = plan_route(grid, np.array(retrace[-1]), self.target, self.hard_clearance,
@@ -344,8 +380,15 @@ class EscapeGuidance:
         if onward is None:
             return None
         back = np.array([tuple(centroid)] + retrace[1:])
-        points = np.vstack([back, onward.points[1:]])
-        return Route(points, onward.clearance)
+        return Route(np.vstack([back, onward.points[1:]]), onward.clearance), back
+
+    def _follow(self, points: np.ndarray) -> None:
+        """Make the polyline ``points`` (K, 2) [m] the route the carrot runs on."""
+        self._route = [(float(x), float(y)) for x, y in points]
+        self._lengths = [math.hypot(b[0] - a[0], b[1] - a[1])
+                         for a, b in zip(self._route, self._route[1:])]
+        self._tail = [sum(self._lengths[k + 1:]) for k in range(len(self._lengths))]
+        self._segment = 0
 
     def _start(self, centroid: np.ndarray) -> None:
         self._started = True
@@ -388,7 +431,7 @@ class EscapeGuidance:
                 return ax + f * (bx - ax), ay + f * (by - ay), remaining
             ahead -= lengths[k]
             k += 1
-        return tx, ty, remaining
+        return route[-1][0], route[-1][1], remaining  # the target, or the back-out point
 
     # ------------------------------------------------------------ the step
 
@@ -402,6 +445,12 @@ class EscapeGuidance:
         if not flown or math.hypot(cx - flown[-1][0], cy - flown[-1][1]) >= self._settings.resolution:
             flown.append((cx, cy))
         gx, gy, remaining = self._carrot(cx, cy)
+        if self._onward is not None and (remaining <= 2.0 * self._settings.resolution
+                                         or self._out_of_gap(p, self._gap, self._onward[0])):
+            self._follow(self._onward)  # backed out: on along the route from here
+            self._onward = None
+            self._remaining.clear()  # the remaining length jumps up: not a stall
+            gx, gy, remaining = self._carrot(cx, cy)
         self.goal = (gx, gy)
         self._clf.target = self.goal
         result = self.qp.solve(p)
@@ -414,14 +463,17 @@ class EscapeGuidance:
             multipliers = kkt_multipliers(self.qp, p, result)
             holding = [n for n in multipliers if n != "clf_target" and n != "clf_circle"]
             if holding:
-                self._detected(time, centroid, multipliers)
+                self._detected(time, centroid, multipliers, p)
             else:  # slow, but held by nothing: look again a tenth of a window later
                 for _ in range(max(1, self._window // 10)):
                     self._remaining.popleft()
         return result
 
-    def _detected(self, time: float, centroid: np.ndarray,
-                  multipliers: dict[str, float]) -> None:
+    def _detected(self, time: float, centroid: np.ndarray, multipliers: dict[str, float],
+                  ring: np.ndarray | None = None) -> None:
+        """Record an equilibrium of the ring (4, 2) [m] (None: its centroid
+        alone) at ``centroid`` (2,) [m], held by the rows of ``multipliers``,
+        and replan."""
         obstacles = sorted({i for name in multipliers
                             if (i := _obstacle_index(name, self._num_discs)) is not None})
         detection = Detection(time, centroid.copy(), multipliers, tuple(obstacles))
@@ -433,18 +485,20 @@ class EscapeGuidance:
         if len(self.state.detections) > self.params.max_replans:
             self.state.gave_up_time = time
             return
-        self._close_gaps(centroid, obstacles)
-        route = self._plan(centroid)
-        if route is None:
+        self._close_gaps(centroid, obstacles, ring)
+        planned = self._plan(centroid)
+        if planned is None:
             self.state.gave_up_time = time
             return
+        route, retrace = planned
         detection.route = route
         detection.backout = 0.0 if self._backout is None else self._backout[1]
-        self._route = [(float(x), float(y)) for x, y in route.points]
-        self._lengths = [math.hypot(b[0] - a[0], b[1] - a[1])
-                         for a, b in zip(self._route, self._route[1:])]
-        self._tail = [sum(self._lengths[k + 1:]) for k in range(len(self._lengths))]
-        self._segment = 0
+        if retrace is None:
+            self._follow(route.points)
+            self._onward = None
+        else:  # the retrace first, with the carrot on it; the rest once it is flown
+            self._follow(retrace)
+            self._onward = route.points[len(retrace) - 1:]
 
 
 class PlainGuidance:
