@@ -226,7 +226,7 @@ def _crosses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> bool
     return (orient(a, b, c) != orient(a, b, d)) and (orient(c, d, a) != orient(c, d, b))
 
 
-def _guide_at_the_gap(max_backout: float):
+def _guide_at_the_gap(max_backout: float, with_ring: bool = False):
     """A guide whose formation has flown from x = 1 to x = 5.3 along y = 0 and
     is held in the mouth of the gap: the centroid 0.2 m from the wall
     joining the boxes' centres, so the wall cuts its grid cell off."""
@@ -240,7 +240,8 @@ def _guide_at_the_gap(max_backout: float):
     for k, x in enumerate(np.arange(1.0, 5.3 + 1e-9, 0.05)):
         guide.solve(square + (x, 0.0), 0.01 * k)
     held_by = {"polygon1_witness1": 1.0, "polygon2_witness1": 1.0, "clf_target": 1.0}
-    guide._detected(1.0, np.array([5.3, 0.0]), held_by)
+    guide._detected(1.0, np.array([5.3, 0.0]), held_by,
+                    square + (5.3, 0.0) if with_ring else None)
     return guide, guide.state.detections[-1]
 
 
@@ -271,6 +272,26 @@ def test_a_wall_refused_at_the_centroid_is_kept_by_backing_out_along_the_flown_p
     assert obstacle_clearance(onward, guide.obstacles).min() >= (
         guide.hard_clearance - guide._settings.resolution / np.sqrt(2) - 1e-9)
     np.testing.assert_allclose(points[-1], (10.0, 0.0))
+
+
+def test_backing_out_takes_the_whole_formation_out_of_the_gap_then_goes_on():
+    """With the ring given, the back-out point q is the last flown point with
+    the square translated there at least s = 0.1 m on the near side of the
+    centre line x = 5.5 (its vertices at |y| = 1 lie beside the segment's
+    span |y| <= 1.8): q_x <= 4.4, and the flown point after it does not
+    qualify. The CLF target stays on the retrace (y = 0, x in [q_x, 5.3])
+    until the formation is out of the gap, then follows the route on."""
+    guide, detection = _guide_at_the_gap(max_backout=4.0, with_ring=True)
+    square = np.array(SQUARE, dtype=float) - (1.0, 0.0)
+    q_x = 5.3 - detection.backout
+    assert 4.3 - 1e-9 < q_x <= 4.4 + 1e-9
+    guide.solve(square + (5.0, 0.0), 2.0)  # still in the gap: aim along the retrace
+    gx, gy = guide.goal
+    assert gy == 0.0 and q_x - 1e-9 <= gx <= 5.3
+    assert guide._onward is not None
+    guide.solve(square + (q_x - 0.01, 0.0), 2.01)  # out of it: on along the route
+    assert guide._onward is None
+    assert abs(guide.goal[1]) > 0.5  # the route leaves y = 0 to go round a box
 
 
 def test_without_backing_out_the_refused_wall_leaves_the_route_through_the_gap():
