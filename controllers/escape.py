@@ -47,8 +47,11 @@ replans are capped.
 it, and a formation pressed into a gap sits on that gap's wall: its cell is
 cut off, the wall is refused and every replan returns the route through the
 same gap (measured on a box field: five replans from within 5 cm of each
-other, each the same 5.4 m route). So a wall refused because the centroid is
-within c_hard + 2 s of it (s: the grid cell) is tried again from the last
+other, each the same 5.4 m route). Often the formation squeezes through on
+the next try, so the first detection replans as above; when the formation
+is detected again within 2 s of where it was last detected (it has not got
+anywhere), a wall refused because the centroid is within c_hard + 2 s of it
+(s: the grid cell) is tried again from the last
 point q of the flown centroid path that is out of the gap: q at least
 c_hard + 2 s from the wall, and the formation translated there (its
 vertices p_k - c + q) out of the gap too, every vertex at least s on q's
@@ -288,8 +291,9 @@ class EscapeGuidance:
         the next route goes around them; the gaps nearest the target first,
         and a wall only when the target stays reachable with it (the gap the
         formation came in by, in a pocket of three, stays open: it is the
-        way back out). A wall refused because the centroid sits on it is
-        tried again from a point of the flown path out of the gap, for the
+        way back out). A wall refused because the centroid sits on it, at a
+        detection within 2 s of the previous one, is tried again from a point
+        of the flown path out of the gap, for the
         formation ``ring`` (4, 2) [m] as it is (:meth:`_backout_point`).
         Walls only ever add, so the layer cannot loop."""
         self._backout = None
@@ -305,13 +309,17 @@ class EscapeGuidance:
                     walls.append((float(np.linalg.norm(middle - self.target)), wall, ends))
         near = self.hard_clearance + 2.0 * self._settings.resolution
         offsets = None if ring is None else ring - centroid  # the vertices about the centroid
+        detections = self.state.detections  # the current one is the last
+        again = len(detections) > 1 and float(np.linalg.norm(
+            detections[-2].centroid - centroid)) <= 2.0 * self._settings.resolution
         start = centroid
         for _, wall, ends in sorted(walls, key=lambda item: item[0]):
             walled = grid.adding(wall)
             if reachable(walled, start, self.target, self.hard_clearance):
                 grid = walled
                 self._walls.append(wall)
-            elif self._backout is None and float(point_distances(start, wall)) < near:
+            elif (self._backout is None and again
+                  and float(point_distances(start, wall)) < near):
                 backout = self._backout_point(walled, wall, ends, near, offsets)
                 if backout is not None:
                     grid = walled

@@ -228,8 +228,9 @@ def _crosses(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> bool
 
 def _guide_at_the_gap(max_backout: float, with_ring: bool = False):
     """A guide whose formation has flown from x = 1 to x = 5.3 along y = 0 and
-    is held in the mouth of the gap: the centroid 0.2 m from the wall
-    joining the boxes' centres, so the wall cuts its grid cell off."""
+    is held in the mouth of the gap twice (the back-out is for a formation
+    held again where it was): the centroid 0.2 m from the wall joining the
+    boxes' centres, so the wall cuts its grid cell off."""
     from controllers.convex import ConvexObstacle
 
     params = QpParams(edge_length=2.0, target=(10.0, 0.0), standoff_radius=2 ** 0.5,
@@ -240,8 +241,11 @@ def _guide_at_the_gap(max_backout: float, with_ring: bool = False):
     for k, x in enumerate(np.arange(1.0, 5.3 + 1e-9, 0.05)):
         guide.solve(square + (x, 0.0), 0.01 * k)
     held_by = {"polygon1_witness1": 1.0, "polygon2_witness1": 1.0, "clf_target": 1.0}
-    guide._detected(1.0, np.array([5.3, 0.0]), held_by,
-                    square + (5.3, 0.0) if with_ring else None)
+    ring = square + (5.3, 0.0) if with_ring else None
+    guide._detected(1.0, np.array([5.3, 0.0]), held_by, ring)
+    first = guide.state.detections[-1]
+    assert first.backout == 0.0 and not guide._walls  # the first time: replan, no back-out
+    guide._detected(3.0, np.array([5.3, 0.0]), held_by, ring)  # held at the same place again
     return guide, guide.state.detections[-1]
 
 
@@ -315,19 +319,20 @@ def _wedge_gap_distance(log, s) -> np.ndarray:
 
 
 def test_physics_wedge_backs_out_of_the_gap():
-    """CI twin of the slow test below: within 14 s the formation is held in
-    the gap (a KKT detection at 8.8 s), the escape retraces the flown path,
-    and the centroid has moved away from the gap; no contact, no QP failure."""
+    """CI twin of the slow test below: within 15 s the formation is held in
+    the gap (KKT detections at 8.8 s and, after a replan through the same
+    gap, at 10.8 s), the escape then retraces the flown path, and the
+    centroid has moved away from the gap; no contact, no QP failure."""
     from mjsim.physics import PhysicsOptions, run_physics
 
     s = load_scenario(WEDGE)
-    log = run_physics(s, PhysicsOptions(duration=14.0, record_state=False))
+    log = run_physics(s, PhysicsOptions(duration=15.0, record_state=False))
     detections = log.extra["escape_detections_s"]
-    assert len(detections) == 1
+    assert len(detections) == 2
     assert any("first retracing" in e for e in log.events)
     backout = compute_metrics(log, s)["escape_backout_m"]
-    assert len(backout) == 1 and 0.1 < backout[0] <= s.escape.max_backout
-    k = int(np.searchsorted(log.t, detections[0]))
+    assert backout[0] == 0.0 and 0.1 < backout[1] <= s.escape.max_backout
+    k = int(np.searchsorted(log.t, detections[1]))
     distance = _wedge_gap_distance(log, s)
     assert distance[k] < 0.3  # pressed into the gap when detected
     assert distance[-1] > distance[k] + 0.5  # and out of it since
@@ -337,13 +342,14 @@ def test_physics_wedge_backs_out_of_the_gap():
 
 @pytest.mark.slow
 def test_physics_wedge_arrives_after_backing_out():
-    """The full 60 s: one detection, arrival, 0 contacts, clearance > 0 (without
-    backing out it deadlocks: five replans of the same route, then gives up)."""
+    """The full 60 s: two detections, arrival (measured: 59.2 s), 0 contacts,
+    clearance > 0 (without backing out it deadlocks: five replans of the same
+    route, then gives up)."""
     from mjsim.physics import PhysicsOptions, run_physics
 
     s = load_scenario(WEDGE)
     log = run_physics(s, PhysicsOptions(record_state=False))
     m = compute_metrics(log, s)
     assert m["converged"] and not m["deadlock"]
-    assert len(m["equilibria_detected_s"]) == 1 and m["escape_backout_m"][0] > 0
+    assert len(m["equilibria_detected_s"]) == 2 and m["escape_backout_m"][1] > 0
     assert m["collisions"] == 0 and min(m["intersample_clearance_min_m"]) > 0
