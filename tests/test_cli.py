@@ -154,14 +154,16 @@ def test_instability_stops_the_run_with_a_message_and_a_partial_log(tmp_path: Pa
     calls = {"n": 0}
 
     def diverging(real_step):
-        def step(model, data, *args):
-            real_step(model, data, *args)
-            calls["n"] += 1
-            if calls["n"] == 1500:
-                data.qpos[0] = np.nan
+        def step(model, data, *args, nstep=1):  # one step at a time, counted
+            for _ in range(nstep):
+                real_step(model, data, *args)
+                calls["n"] += 1
+                if calls["n"] == 1500:
+                    data.qpos[0] = np.nan
         return step
 
-    # The runner finishes each period's first step with mj_step2, the rest with mj_step.
+    # The runner finishes each period's first step with mj_step2, the rest with
+    # mj_step (one call per step, or one with nstep under the control callback).
     for name in ("mj_step", "mj_step2"):
         monkeypatch.setattr(mjsim.physics.mujoco, name, diverging(getattr(mujoco, name)))
     code = main(["fly", "--out", str(tmp_path / "out"), "--duration", "5"])
