@@ -26,10 +26,7 @@ import math
 
 import numpy as np
 
-try:
-    import numba
-except ImportError:  # the optional [fast] extra is not installed
-    numba = None
+from controllers.compiled import COMPILED_AVAILABLE, jit
 
 
 def certificate_discs(p: np.ndarray, u: np.ndarray, period: float, centers: np.ndarray,
@@ -148,17 +145,13 @@ def largest_scale(h: float, b: float, a: float) -> float:
     return clipped if clipped > 0.0 else 0.0  # max(0.0, clipped)
 
 
-COMPILED_AVAILABLE = numba is not None and not numba.config.DISABLE_JIT
-"""True when numba is importable and compiles."""
-
 if COMPILED_AVAILABLE:
     # error_model="numpy": a degenerate ring (an edge of length 0) gives
     # inf/NaN instead of raising ZeroDivisionError; no fastmath, so the
     # arithmetic is IEEE as written. largest_scale is rebound to its compiled
     # version first, since certificate_discs calls it by its global name.
-    _jit = numba.njit(cache=True, error_model="numpy")
-    largest_scale = _jit(largest_scale)
-    compiled_certificate_discs = _jit(certificate_discs)
+    largest_scale = jit(largest_scale)
+    compiled_certificate_discs = jit(certificate_discs)
     """:func:`certificate_discs` compiled (same signature)."""
 else:
     compiled_certificate_discs = None

@@ -28,10 +28,7 @@ import math
 
 import numpy as np
 
-try:
-    import numba
-except ImportError:  # the optional [fast] extra is not installed
-    numba = None
+from controllers.compiled import COMPILED_AVAILABLE, jit
 
 ROW_SIZE = 9
 """Floats per row: h, four weights, the witness point, the normal."""
@@ -365,21 +362,17 @@ def ring_rows(points: np.ndarray, fx: np.ndarray, fy: np.ndarray, fex: np.ndarra
     _vertex_ring(out, 1, uav, xs, ys, fx[index], fy[index], radius)
 
 
-COMPILED_AVAILABLE = numba is not None and not numba.config.DISABLE_JIT
-"""True when numba is importable and compiles."""
-
 if COMPILED_AVAILABLE:
     # No fastmath: IEEE arithmetic as written. The helpers are rebound to
     # their compiled versions first, since the callers use their global names.
-    _jit = numba.njit(cache=True, error_model="numpy")
-    _clip01 = _jit(_clip01)
-    _witness = _jit(_witness)
-    _point_polygon = _jit(_point_polygon)
-    _vertex_ring = _jit(_vertex_ring)
-    _side_edge = _jit(_side_edge)
-    _next_feature = _jit(_next_feature)
-    _polygon_ring = _jit(_polygon_ring)
-    compiled_ring_rows = _jit(ring_rows)
+    _clip01 = jit(_clip01)
+    _witness = jit(_witness)
+    _point_polygon = jit(_point_polygon)
+    _vertex_ring = jit(_vertex_ring)
+    _side_edge = jit(_side_edge)
+    _next_feature = jit(_next_feature)
+    _polygon_ring = jit(_polygon_ring)
+    compiled_ring_rows = jit(ring_rows)
     """:func:`ring_rows` compiled (same signature)."""
 else:
     compiled_ring_rows = None

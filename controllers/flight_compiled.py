@@ -44,17 +44,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from controllers.compiled import COMPILED_AVAILABLE, jit, numba
 from controllers.flight import MIN_LIFT_FRACTION, FastFlightKernel, FlightController
 from controllers.vehicle import GRAVITY
 
-try:
-    import numba
-except ImportError:  # the optional [fast] extra is not installed
-    numba = None
-
-COMPILED_AVAILABLE = numba is not None and not numba.config.DISABLE_JIT
-"""True when numba is importable and compiles (``NUMBA_DISABLE_JIT=1`` would
-run the law as plain Python, ~40 us a call), i.e. ``"compiled"`` can run."""
+# COMPILED_AVAILABLE: numba importable and compiling (``NUMBA_DISABLE_JIT=1``
+# would run the law as plain Python, ~40 us a call), i.e. "compiled" can run.
 
 COMPILED_UNAVAILABLE = ("'compiled' needs numba, which is not installed or is disabled by "
                         "NUMBA_DISABLE_JIT (pip install -e '.[fast]' in the repository); "
@@ -218,9 +213,8 @@ if COMPILED_AVAILABLE:
     # non-finite state) instead of a ZeroDivisionError; no fastmath, so the
     # arithmetic is IEEE as written. saturate_vehicle is rebound to its
     # compiled version first, since flight_law calls it by its global name.
-    _jit = numba.njit(cache=True, error_model="numpy")
-    saturate_vehicle = _jit(saturate_vehicle)
-    compiled_flight_law = _jit(flight_law)
+    saturate_vehicle = jit(saturate_vehicle)
+    compiled_flight_law = jit(flight_law)
     """:func:`flight_law` compiled (same signature)."""
 else:
     compiled_flight_law = None
