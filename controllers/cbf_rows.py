@@ -37,7 +37,7 @@ from controllers.convex import (
     ring_rows_floats,
     vehicle_contact_floats,
 )
-from controllers.convex_compiled import ROW_SIZE, compiled_ring_rows
+from controllers.convex_compiled import ROW_SIZE, compiled_ring_rows, core_arguments
 from controllers.geometry import EDGES, shape_barrier
 from controllers.sampled_data import ZohBounds
 
@@ -489,9 +489,7 @@ class PolygonObstacleRows(RowFamily):
         self.h: list[float] = [math.inf] * self.num_rows
         self.witnesses: list[tuple[tuple[float, ...], ...]] = []
         # The compiled rows' inputs (controllers.convex_compiled), built once.
-        self._cores = [tuple(np.array(a, dtype=float) for a in
-                             (o._fx, o._fy, o._fex, o._fey, o._flen)) + (o.radius, o.is_disc)
-                       for o in self.obstacles]
+        self._cores = [core_arguments(o) for o in self.obstacles]
         self._points = np.zeros((4, 2))
         self._rows = np.zeros((2, ROW_SIZE))
 

@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 from controllers.compiled import COMPILED_AVAILABLE, jit
+from controllers.convex import ConvexObstacle
 
 ROW_SIZE = 9
 """Floats per row: h, four weights, the witness point, the normal."""
@@ -310,6 +311,16 @@ def _polygon_ring(out: np.ndarray, uav: np.ndarray, xs: np.ndarray, ys: np.ndarr
     _witness(out, 1, h, ua, 1.0 - tau_hi, ub, tau_hi, (1.0 - tau_hi) * xa + tau_hi * xb,
              (1.0 - tau_hi) * ya + tau_hi * yb, nx, ny)
     return 2
+
+
+def core_arguments(obstacle: ConvexObstacle) -> tuple:
+    """The arguments of :func:`ring_rows` after ``points`` that describe
+    ``obstacle``: its core's vertices, edges and edge lengths as float arrays
+    (K,) [m] (the walk ``ConvexObstacle`` stores), its radius and whether it
+    is a disc; built once per obstacle."""
+    arrays = tuple(np.array(a, dtype=float) for a in
+                   (obstacle._fx, obstacle._fy, obstacle._fex, obstacle._fey, obstacle._flen))
+    return (*arrays, float(obstacle.radius), bool(obstacle.is_disc))
 
 
 def ring_rows(points: np.ndarray, fx: np.ndarray, fy: np.ndarray, fex: np.ndarray,

@@ -846,7 +846,12 @@ def test_compiled_rows_equal_the_float_rows_bit_for_bit() -> None:
     pairs (disjoint and overlapping, inflated or not, either ring
     orientation), discs, and rings with an edge parallel to a box face
     (contact segments), all of which occur."""
-    from controllers.convex_compiled import ROW_SIZE, compiled_ring_rows, ring_rows
+    from controllers.convex_compiled import (
+        ROW_SIZE,
+        compiled_ring_rows,
+        core_arguments,
+        ring_rows,
+    )
 
     rows_of = compiled_ring_rows if compiled_ring_rows is not None else ring_rows
     rng = np.random.default_rng(17)
@@ -870,10 +875,7 @@ def test_compiled_rows_equal_the_float_rows_bit_for_bit() -> None:
                                  rng.uniform(0.3, 1.5))
             obstacle = convex_polygon(core, float(rng.choice([0.0, 0.1, 0.18])))
         (h1, w1), (h2, w2) = ring_rows_floats(p.tolist(), obstacle)
-        cores = [np.array(a, dtype=float) for a in
-                 (obstacle._fx, obstacle._fy, obstacle._fex, obstacle._fey, obstacle._flen)]
-        rows_of(np.ascontiguousarray(p), *cores, obstacle.radius, obstacle.is_disc,
-                PARALLEL_TOL, out)
+        rows_of(np.ascontiguousarray(p), *core_arguments(obstacle), PARALLEL_TOL, out)
         assert out.tolist() == [[h1, *w1], [h2, *w2]], trial
         if obstacle.is_disc:
             kinds["disc"] += 1
