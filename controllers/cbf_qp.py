@@ -53,8 +53,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controllers import rows_compiled as layout
 from controllers.cbf_rows import (
-    EDGE_RHS_FLUSH,  # noqa: F401  (re-exported: mjsim.bench_qp, tests)
+    EDGE_RHS_FLUSH,  # also re-exported: mjsim.bench_qp, tests
+    NORM_EPS,
     BoxRows,
     ClfCircleRows,
     ClfTargetRows,
@@ -77,7 +79,8 @@ from controllers.qp_solvers import (
     OsqpSolver,
     QpSolution,
 )
-from controllers.sampled_data import ZohBounds, safe_input_scale
+from controllers.rows_compiled import NUM_CONSTANTS, compiled_fill_ring_rows
+from controllers.sampled_data import PROJECTION_SAFETY_FACTOR, ZohBounds, safe_input_scale
 
 
 @dataclass(frozen=True)
@@ -235,10 +238,14 @@ class CbfQp:
         use_public_api: Drive OSQP through ``osqp.OSQP``'s public
             ``update``/``solve`` instead of the lean path of
             :class:`~controllers.osqp_session.OsqpSession` (same iterates).
+        compiled_rows: Fill the ring's and the discs' rows with the compiled
+            kernel of :mod:`controllers.rows_compiled` when numba is
+            installed (the same floats as the families' Python fill, which
+            False selects).
     """
 
     def __init__(self, params: QpParams, solver: str = "daqp",
-                 use_public_api: bool = False) -> None:
+                 use_public_api: bool = False, compiled_rows: bool = True) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         self.params = params
@@ -310,7 +317,9 @@ class CbfQp:
             # Consecutive families: a slice reads them as a view (barrier_rows()
             # runs at every physics control step), not through a fancy index.
             self._barrier_rows = slice(int(self._barrier_rows[0]), int(self._barrier_rows[-1]) + 1)
-        self._relaxed_upper: list[float] = []  # the barrier rows' bounds with u = 0 feasible
+        self._relaxed = np.zeros(self.num_rows)
+        """The barrier rows' bounds with u = 0 feasible, at the barrier rows
+        (sampled-data QPs; written by every assembly)."""
         self._A = np.zeros((self.num_rows, 10))
         self._A_flat = self._A.reshape(-1)  # a view: writes land in _A
         self._upper = np.full(self.num_rows, np.inf)
@@ -330,6 +339,13 @@ class CbfQp:
         self._lower_changed = True
         """The lower bounds changed since the solver last saw them (OSQP
         then needs them resent; DAQP takes them every step)."""
+        self._rows_finite = True
+        """Every row of the last assembly is finite (False after a zero
+        distance; the step is then the counted fallback)."""
+
+        self._kernel = (_RingRowsKernel(self, fam)
+                        if compiled_rows and compiled_fill_ring_rows is not None else None)
+        """The compiled fill of the ring's and discs' families, or None."""
 
         self._p_diag = np.r_[np.ones(8), 2 * params.w1, 2 * params.w2]
         self.solver = solver
@@ -358,24 +374,38 @@ class CbfQp:
 
         Each family of :attr:`families` appends its values and bounds, in
         Python floats (:mod:`controllers.cbf_rows`); they are written with
-        one call per buffer.
+        one call per buffer. With the compiled kernel, the ring's and the
+        discs' families are written by it instead, and only the convex
+        -obstacle families take the Python path.
 
         Returns:
             (block, h_s): per disc obstacle [lambda*_m weights (4),
             p_lambda*_m (2), h_m], shape (M, 7), and h_s of eq. (6).
         """
+        if self._kernel is not None:
+            return self._kernel.fill(p)
+        try:
+            return self._fill_python(p)
+        except ZeroDivisionError:  # a zero distance (coincident UAVs, a point at a centre)
+            self._rows_finite = False
+            return np.full((self.params.num_obstacles, 7), np.nan), math.nan
+
+    def _fill_python(self, p: np.ndarray) -> tuple[np.ndarray, float]:
+        """_assemble by the families' Python fill."""
+        self._rows_finite = True
         ring = self._ring
         ring.update(p)
         if self._zoh is not None and self.params.projection_allowance:
             ring.projection_allowance = self._zoh.projection_allowance(ring.d13)
-        relaxed = self._relaxed_upper
-        relaxed.clear()
+        relaxed: list[float] = []
         vals: list[float] = []
         upper: list[float] = []
         for fill in self._fills:
             fill(ring, vals, upper, relaxed)
         self._A_flat[self._fill_flat] = vals
         self._upper[: self._num_state_rows] = upper
+        if relaxed:
+            self._relaxed[self._barrier_rows] = relaxed
         rhs = upper[: self._num_equality]
         if rhs != self._edge_rhs:
             self._edge_rhs = rhs
@@ -390,6 +420,18 @@ class CbfQp:
             self._lower_changed = True
         return (np.array(self._disc_family.block).reshape(self.params.num_obstacles, 7),
                 self._shape_family.h_s)
+
+    def _nearest_barrier(self) -> float:
+        """The smallest h of every barrier row at the last assembled state [m]."""
+        if self._kernel is not None:
+            nearest = self._kernel.nearest()
+        else:
+            nearest = min(min(self._disc_family.h, default=math.inf),
+                          min(self._vehicle_family.h if self._vehicle_rows else (),
+                              default=math.inf))
+        for family in self._polygon_families:
+            nearest = min(nearest, min(family.h, default=math.inf))
+        return nearest
 
     # ------------------------------------------------------------- solve
 
@@ -418,6 +460,8 @@ class CbfQp:
         self.solves += 1
         if not math.isfinite(float(p.sum())):  # NaN or inf: rows no solver can take
             return self._rejected(block, h_s, "non-finite state")
+        if not self._rows_finite:
+            return self._rejected(block, h_s, "non-finite rows")
         solution = self._solve_assembled()
         iterations = solution.iterations
         relaxed = False
@@ -471,8 +515,8 @@ class CbfQp:
         """Raise the sampled-data bounds of the barrier rows to 0 (u = 0
         feasible again); False when none was negative."""
         rows = self._barrier_rows
-        relaxed = self._relaxed_upper
-        if relaxed == self._upper[rows].tolist():
+        relaxed = self._relaxed[rows]
+        if np.array_equal(relaxed, self._upper[rows]):
             return False
         self._upper[rows] = relaxed
         return True
@@ -490,12 +534,7 @@ class CbfQp:
                               a3 * a3 + b3 * b3))
         e_p = zoh.projection_allowance(self.params.delta_min) if self.params.projection_allowance \
             else 0.0
-        nearest = min(min(self._disc_family.h, default=math.inf),
-                      min(self._vehicle_family.h if self._vehicle_rows else (),
-                          default=math.inf))
-        for family in self._polygon_families:
-            nearest = min(nearest, min(family.h, default=math.inf))
-        if nearest >= zoh.period * speed + e_p:
+        if self._nearest_barrier() >= zoh.period * speed + e_p:
             return 1.0
         vehicle_radius = self.params.vehicle_radius
         if not (self._vehicle_rows or self._polygon_families and vehicle_radius > 0):
@@ -528,3 +567,104 @@ class CbfQp:
         return QpResult(u=u, slack=slack, status=status, fallback=x is None,
                         iterations=iterations, lambda_weights=block[:, :4],
                         lambda_points=block[:, 4:6], h_obstacle=block[:, 6], h_shape=h_s, y=y)
+
+
+class _RingRowsKernel:
+    """CbfQp's row buffers filled by :func:`~controllers.rows_compiled.fill_ring_rows`.
+
+    The edge, shape, CLF, disc and vehicle-disc families are written by the
+    compiled kernel (bit for bit their Python fill); the convex-obstacle
+    families, if any, keep their Python fill, written at their own rows.
+    The constants are those the families hold, so both paths read the same
+    floats; the CLF target is read from its family at every fill (the
+    escape layer moves it).
+    """
+
+    def __init__(self, qp: CbfQp, families: dict[type, RowFamily]) -> None:
+        params, zoh = qp.params, qp._zoh
+        self._qp = qp
+        self._clf: ClfTargetRows = families[ClfTargetRows]
+        edges: EdgeRows = families[EdgeRows]
+        shape: ShapeRows = families[ShapeRows]
+        circle: ClfCircleRows = families[ClfCircleRows]
+        discs: DiscObstacleRows = families[DiscObstacleRows]
+        vehicles: VehicleDiscRows | None = families.get(VehicleDiscRows)
+        c = np.zeros(NUM_CONSTANTS)
+        c[layout.EDGE_LENGTH], c[layout.EDGE_GAIN] = edges.edge_length, edges.gain
+        c[layout.ETA], c[layout.DELTA_MIN], c[layout.DELTA_MAX] = (shape.eta, shape.delta_min,
+                                                                   shape.delta_max)
+        c[layout.U_MAX] = shape.u_max
+        c[layout.BETA_T] = self._clf.beta_T
+        c[layout.STANDOFF], c[layout.BETA_C] = circle.standoff_radius, circle.beta_c
+        c[layout.NORM_EPS] = NORM_EPS
+        c[layout.GAMMA], c[layout.KAPPA] = discs.gamma, discs.kappa
+        c[layout.EDGE_RHS_FLUSH] = EDGE_RHS_FLUSH
+        if zoh is not None:
+            T, V, W = zoh.period, zoh.vertex_speed, zoh.edge_rate
+            c[layout.PERIOD] = T
+            c[layout.ROT_TT], c[layout.ROT_WW] = T * T, W * W
+            c[layout.ROT_TV], c[layout.ROT_WV] = T * V, W * V
+            if params.projection_allowance:
+                relative = 2.0 * V  # sampled_data.projection_allowance's stretch
+                c[layout.STRETCH] = relative * relative * T * T / (2.0 * zoh.edge_length)
+                c[layout.SAFETY_FACTOR] = PROJECTION_SAFETY_FACTOR
+        self._constants = c
+        self._rows = np.array([qp.row_shape, qp.row_clf_target, qp.row_clf_circle,
+                               qp.row_obstacles.start,
+                               qp.row_vehicles.start if vehicles is not None else -1],
+                              dtype=np.int64)
+        self._discs = np.array(discs.obstacles, dtype=float).reshape(-1, 3)
+        self._vehicle_discs = (np.array(vehicles.obstacles, dtype=float).reshape(-1, 3)
+                               if vehicles is not None else np.zeros((0, 3)))
+        self._block = np.zeros((params.num_obstacles, 7))
+        self._vehicle_h = np.full(4 * len(self._discs) if vehicles is not None else 0, math.inf)
+        self._nearest = math.inf
+        # The convex-obstacle families: Python fill, at their own entries and rows.
+        self._python = [f for f in qp.families
+                        if isinstance(f, (PolygonObstacleRows, VehiclePolygonRows))]
+        flat, rows = [], []
+        for family, block in zip(qp.families, qp.family_rows):
+            if family in self._python:
+                flat += [(block.start + r) * 10 + col for r, cols in enumerate(family.columns)
+                         for col in cols]
+                rows += range(block.start, block.stop)
+        self._python_flat = np.array(flat, dtype=int)
+        self._python_rows = np.array(rows, dtype=int)
+
+    def fill(self, p: np.ndarray) -> tuple[np.ndarray, float]:
+        """CbfQp._assemble at positions p (4, 2) [m]: (block (M, 7), h_s)."""
+        qp, c = self._qp, self._constants
+        c[layout.TARGET_X], c[layout.TARGET_Y] = self._clf.target
+        h_s, lower_changed, qp._rows_finite, self._nearest = compiled_fill_ring_rows(
+            p, c, self._rows, self._discs, self._vehicle_discs, qp._A, qp._lower, qp._upper,
+            qp._relaxed, self._block, self._vehicle_h)
+        if lower_changed:
+            qp._lower_changed = True
+        if self._python:
+            try:
+                self._fill_python(p)
+            except ZeroDivisionError:
+                qp._rows_finite = False
+        return self._block.copy(), h_s
+
+    def _fill_python(self, p: np.ndarray) -> None:
+        """The convex-obstacle families' Python fill, at their rows."""
+        qp = self._qp
+        ring = qp._ring
+        ring.update(p)
+        if qp._zoh is not None and qp.params.projection_allowance:
+            ring.projection_allowance = qp._zoh.projection_allowance(ring.d13)
+        vals: list[float] = []
+        upper: list[float] = []
+        relaxed: list[float] = []
+        for family in self._python:
+            family.fill(ring, vals, upper, relaxed)
+        qp._A_flat[self._python_flat] = vals
+        qp._upper[self._python_rows] = upper
+        if relaxed:
+            qp._relaxed[self._python_rows] = relaxed
+
+    def nearest(self) -> float:
+        """The smallest h of the disc and vehicle-disc rows at the last fill [m]
+        (inf without any; NaN propagates, so a degenerate state is always certified)."""
+        return self._nearest

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from controllers.daqp_c import DaqpWorkspace, LayoutError, workspace_available
 from controllers.osqp_session import SOLVED, OsqpSession
 
 FEASIBILITY_TOL = 1e-6
@@ -126,27 +127,71 @@ def _accepted(A, lower, upper, x) -> bool:
 class DaqpSolver:
     """DAQP with one persistent workspace, warm-started from the last active set.
 
+    The workspace is driven through DAQP's C API
+    (:class:`~controllers.daqp_c.DaqpWorkspace`: the same C calls as
+    ``daqp.Model``'s ``update`` and ``solve``, the same answers, without the
+    wrapper's per-call cost) when the installed DAQP is one whose C structs
+    that module knows, and through ``daqp.Model`` otherwise or with
+    ``use_c_api=False``.
+
     Args:
         p_diag: The objective's diagonal Hessian, (n,), positive.
         equality: Which rows are equalities, (m,) bool.
+        use_c_api: Allow the C API path.
     """
 
     name = "daqp"
 
-    def __init__(self, p_diag: np.ndarray, equality: np.ndarray) -> None:
+    def __init__(self, p_diag: np.ndarray, equality: np.ndarray, use_c_api: bool = True) -> None:
         import daqp
 
         self._daqp = daqp
-        self._H = np.diag(np.asarray(p_diag, dtype=float))
+        self._p_diag = np.asarray(p_diag, dtype=float)
+        self._H = np.diag(self._p_diag)
         self._f = np.zeros(len(p_diag))
         self._sense = np.where(np.asarray(equality, dtype=bool), EQUALITY_SENSE, 0).astype(np.int32)
         self._model = None
         self._lower = self._upper = None
+        self._workspace: DaqpWorkspace | None = None
+        self.uses_c_api = use_c_api and workspace_available()
+        """Steps go through DAQP's C API (False: through ``daqp.Model``)."""
 
     def solve(self, A: np.ndarray, lower: np.ndarray, upper: np.ndarray,
               lower_changed: bool = True) -> QpSolution:
         """Solve at A (m, n) C-contiguous, bounds (m,); ``lower_changed`` is
         ignored (DAQP takes both bound vectors every step)."""
+        if self.uses_c_api:
+            try:
+                return self._solve_c(A, lower, upper)
+            except LayoutError:
+                self.uses_c_api = False  # not DAQP 0.11's structs: the wrapper from now on
+                self._workspace = None
+        return self._solve_model(A, lower, upper)
+
+    def _solve_c(self, A: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QpSolution:
+        """One step through :class:`~controllers.daqp_c.DaqpWorkspace`."""
+        workspace = self._workspace
+        if workspace is None:
+            workspace = DaqpWorkspace(self._p_diag, self._sense, DAQP_SETTINGS["primal_tol"])
+            self._workspace = workspace
+        if not workspace.is_set_up:
+            flag = workspace.setup(A, lower, upper)
+            if flag < 0:
+                return self._failed(A, f"setup failed ({flag}) (daqp)")
+        exitflag, iterations, worst, update_flag = workspace.solve(A, lower, upper)
+        if update_flag < 0:
+            workspace.release()  # set up afresh next time
+            return self._failed(A, "update rejected (daqp)")
+        status = DAQP_EXIT_NAMES.get(exitflag, f"exit flag {exitflag} (daqp)")
+        ok = exitflag == 1 and worst <= FEASIBILITY_TOL
+        y = workspace.lam.copy()
+        x = workspace.x.copy() if ok else None
+        if exitflag < 0:
+            workspace.release()  # as below: a failed solve leaves the working set unknown
+        return QpSolution(x, y, status, iterations)
+
+    def _solve_model(self, A: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QpSolution:
+        """One step through ``daqp.Model``."""
         if self._lower is None or self._lower.shape != lower.shape:
             self._lower, self._upper = np.empty_like(lower), np.empty_like(upper)
         lower = np.maximum(lower, -DAQP_INFINITY, out=self._lower)

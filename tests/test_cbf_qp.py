@@ -16,6 +16,7 @@ import osqp
 import pytest
 
 from controllers.cbf_qp import DAQP_STATUS, EDGE_RHS_FLUSH, CbfQp, QpParams
+from controllers.daqp_c import DaqpWorkspace, row_violation
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
 from controllers.osqp_session import OsqpSession, OsqpSolution
 from controllers.qp_solvers import DaqpSolver, QpSolution
@@ -570,16 +571,29 @@ class _GarbageModel:
         return x, 0.0, 1, {"lam": np.zeros(self.m), "iterations": 1}
 
 
-@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+@pytest.mark.parametrize("solver", ["daqp", "daqp-c", "osqp"])
 def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.MonkeyPatch,
                                                             params: QpParams, solver: str) -> None:
     """The solver says "solved" but x violates the rows: the result is either the
     fallback or a point that meets every row (another solve may recover one); never
-    the garbage."""
-    qp = CbfQp(params, solver=solver)
+    the garbage. "daqp" is DAQP through daqp.Model, "daqp-c" through its C API
+    (controllers.daqp_c), whose answer is replaced after the real solve."""
+    qp = CbfQp(params, solver=solver.removesuffix("-c"))
+    if solver == "daqp":
+        qp._primary.uses_c_api = False
     qp.solve(PAPER_SQUARE)
     if solver == "daqp":
         qp._primary._model = _GarbageModel(qp.num_rows)
+    elif solver == "daqp-c":
+        if not qp._primary.uses_c_api:
+            pytest.skip("the installed DAQP is not one whose C structs controllers.daqp_c knows")
+        real_solve = DaqpWorkspace.solve
+
+        def garbage_solve(self, A, lower, upper):
+            exitflag, iterations, _, update_flag = real_solve(self, A, lower, upper)
+            self.x[:] = np.r_[np.full(8, 5.0), -1.0, -1.0]
+            return exitflag, iterations, row_violation(A, lower, upper, self.x), update_flag
+        monkeypatch.setattr(DaqpWorkspace, "solve", garbage_solve)
     else:
         garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
         monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None:
@@ -591,7 +605,7 @@ def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.
     else:
         assert violation(qp, PAPER_SQUARE, result.u, result.slack) <= FEAS_TOL
         assert not np.allclose(result.u, 5.0)
-    if solver == "daqp":
+    if solver.startswith("daqp"):
         assert not result.fallback and qp.osqp_fallbacks == 1
 
 
@@ -826,22 +840,27 @@ def monolithic_rows(p: np.ndarray, prm: QpParams
     return vals, upper, relaxed
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("sampled", [False, True])
 @pytest.mark.parametrize("which", ["plain", "safety"])
 def test_family_assembly_is_bit_identical_to_the_single_loop(
-        which: str, sampled: bool, params: QpParams, safety_params: QpParams,
+        which: str, sampled: bool, compiled: bool, params: QpParams, safety_params: QpParams,
         paper_log: RunLog) -> None:
+    """Both fills (the families' Python floats, and the compiled kernel of
+    controllers.rows_compiled) against the single loop written out above."""
     prm = params if which == "plain" else safety_params
     if sampled:
         prm = replace(prm, sampled_data_period=0.01, barrier_linear_gain=1.5)
-    qp = CbfQp(prm)
+    qp = CbfQp(prm, compiled_rows=compiled)
+    if compiled and qp._kernel is None:
+        pytest.skip("numba is not installed: there is no compiled fill")
     states = fd_states(np.random.default_rng(7), prm, 20) + list(paper_log.p[::500])
     for p in states:
         qp._assemble(p)
         vals, upper, relaxed = monolithic_rows(p, prm)
         assert qp._A_flat[qp._fill_flat].tolist() == vals
         assert qp._upper[: len(upper)].tolist() == upper
-        assert qp._relaxed_upper == relaxed
+        assert qp._relaxed[qp._barrier_rows].tolist() == relaxed or not sampled
 
 
 def test_barrier_rows_are_copies_of_the_named_barrier_rows(safety_params: QpParams) -> None:
