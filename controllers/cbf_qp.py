@@ -37,10 +37,13 @@ Each group of rows is a row family of :mod:`controllers.cbf_rows` (its
 count, sparsity, names, float fill, sampled-data bound and the function it
 differentiates); :func:`row_families` lists them in the order above and
 :class:`CbfQp` lays them out, so a new group of rows is one new family.
+With numba, the edge, shape, CLF, disc and vehicle-disc families are
+filled by one compiled call (:mod:`controllers.rows_compiled`, bit for bit
+their Python fill).
 
 Solving is :mod:`controllers.qp_solvers`' business: by default DAQP (a
 dual active-set method, warm-started from the previous step's active set,
-exact to rounding), with OSQP (the design card's solver) as the fallback
+exact to rounding; through its C API, :mod:`controllers.daqp_c`), with OSQP (the design card's solver) as the fallback
 for any step DAQP does not settle, or as the primary solver with
 ``CbfQp(..., solver="osqp")``. A solution is accepted only when it meets
 every row to FEASIBILITY_TOL.
@@ -305,7 +308,6 @@ class CbfQp:
         if fixed != sorted(fixed):
             raise AssertionError("families with fixed bounds must come last")
         self._filled_families = [f for f in self.families if f.fixed_bounds is None]
-        self._fills = [f.fill for f in self._filled_families]
         self._num_state_rows = sum(f.num_rows for f in self._filled_families)
         """Rows whose bound _assemble writes (the leading ones)."""
         self._ring = RingFloats()
@@ -390,22 +392,33 @@ class CbfQp:
             self._rows_finite = False
             return np.full((self.params.num_obstacles, 7), np.nan), math.nan
 
-    def _fill_python(self, p: np.ndarray) -> tuple[np.ndarray, float]:
-        """_assemble by the families' Python fill."""
-        self._rows_finite = True
+    def _fill_families(self, p: np.ndarray, families: list[RowFamily], flat: np.ndarray,
+                       rows: slice | np.ndarray, relaxed_rows: slice | np.ndarray
+                       ) -> list[float]:
+        """Fill ``families`` in Python floats at positions p (4, 2) [m]: their
+        values at the entries ``flat`` of A (row * 10 + column), their bounds
+        at ``rows`` and their relaxed bounds at ``relaxed_rows``; returns the
+        bounds."""
         ring = self._ring
         ring.update(p)
         if self._zoh is not None and self.params.projection_allowance:
             ring.projection_allowance = self._zoh.projection_allowance(ring.d13)
-        relaxed: list[float] = []
         vals: list[float] = []
         upper: list[float] = []
-        for fill in self._fills:
-            fill(ring, vals, upper, relaxed)
-        self._A_flat[self._fill_flat] = vals
-        self._upper[: self._num_state_rows] = upper
+        relaxed: list[float] = []
+        for family in families:
+            family.fill(ring, vals, upper, relaxed)
+        self._A_flat[flat] = vals
+        self._upper[rows] = upper
         if relaxed:
-            self._relaxed[self._barrier_rows] = relaxed
+            self._relaxed[relaxed_rows] = relaxed
+        return upper
+
+    def _fill_python(self, p: np.ndarray) -> tuple[np.ndarray, float]:
+        """_assemble by the families' Python fill."""
+        self._rows_finite = True
+        upper = self._fill_families(p, self._filled_families, self._fill_flat,
+                                    slice(0, self._num_state_rows), self._barrier_rows)
         rhs = upper[: self._num_equality]
         if rhs != self._edge_rhs:
             self._edge_rhs = rhs
@@ -649,20 +662,8 @@ class _RingRowsKernel:
 
     def _fill_python(self, p: np.ndarray) -> None:
         """The convex-obstacle families' Python fill, at their rows."""
-        qp = self._qp
-        ring = qp._ring
-        ring.update(p)
-        if qp._zoh is not None and qp.params.projection_allowance:
-            ring.projection_allowance = qp._zoh.projection_allowance(ring.d13)
-        vals: list[float] = []
-        upper: list[float] = []
-        relaxed: list[float] = []
-        for family in self._python:
-            family.fill(ring, vals, upper, relaxed)
-        qp._A_flat[self._python_flat] = vals
-        qp._upper[self._python_rows] = upper
-        if relaxed:
-            qp._relaxed[self._python_rows] = relaxed
+        rows = self._python_rows
+        self._qp._fill_families(p, self._python, self._python_flat, rows, rows)
 
     def nearest(self) -> float:
         """The smallest h of the disc and vehicle-disc rows at the last fill [m]

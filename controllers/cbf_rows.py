@@ -7,11 +7,15 @@ p_dot = u its rows' u-part is (:meth:`RowFamily.differentiated`, the finite
 -difference test's hook). :class:`~controllers.cbf_qp.CbfQp` lays the
 families out in the order of :func:`row_families` and owns the solvers.
 
-Filling runs at the control rate next to an OSQP solve of similar cost, so
-it is written in Python floats (a float operation costs ~50 ns here, a numpy
-call ~1-2 us): each family appends its values to shared lists, in the order
-of its ``columns``, and :class:`~controllers.cbf_qp.CbfQp` writes them with
-one call per buffer.
+Filling runs at the control rate, so it is written in Python floats (a
+float operation costs ~50 ns here, a numpy call ~1-2 us): each family
+appends its values to shared lists, in the order of its ``columns``, and
+:class:`~controllers.cbf_qp.CbfQp` writes them with one call per buffer.
+With numba installed, the ring's and the discs' families are filled by
+the compiled kernel of :mod:`controllers.rows_compiled` instead, written
+term for term as the ``fill`` methods here (the same floats); these
+methods stay the reference, the path without numba, and the convex
+families' fill.
 
 Barrier families (``barrier = True``) carry the sampled-data bound of
 :mod:`controllers.sampled_data` when the QP has a zero-order-hold period,
