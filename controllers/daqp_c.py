@@ -18,7 +18,7 @@ that also copies A in, clips the bounds and checks the answer
 The C structs are DAQP 0.11's (``csrc/include/types.h`` and ``api.h`` of
 its sdist): ``DAQPProblem`` and ``DAQPResult`` are written here, while the
 workspace is an opaque, zeroed block of which three things are read, each
-checked before it is trusted (:func:`_check_layout`):
+checked before it is trusted (:meth:`DaqpWorkspace.setup`):
 
 * the settings pointer, found as the only word ``allocate_daqp_settings``
   writes into the zeroed block, and holding DAQP's default ``primal_tol``
@@ -27,8 +27,9 @@ checked before it is trusted (:func:`_check_layout`):
   must be the problem's address and sizes;
 * ``work->sense``, the active set the next update starts from.
 
-Any other version of DAQP, or a failed check, makes :func:`workspace_available`
-False and the solver keeps ``daqp.Model`` (:class:`~controllers.qp_solvers.DaqpSolver`).
+Any other version of DAQP makes :func:`workspace_available` False, and a
+failed check raises :class:`LayoutError` at set-up; either way the solver
+keeps ``daqp.Model`` (:class:`~controllers.qp_solvers.DaqpSolver`).
 """
 
 from __future__ import annotations

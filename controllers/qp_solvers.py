@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from controllers.daqp_c import DaqpWorkspace, LayoutError, workspace_available
+from controllers.daqp_c import EXIT_OPTIMAL, DaqpWorkspace, LayoutError, workspace_available
 from controllers.osqp_session import SOLVED, OsqpSession
 
 FEASIBILITY_TOL = 1e-6
@@ -183,7 +183,7 @@ class DaqpSolver:
             workspace.release()  # set up afresh next time
             return self._failed(A, "update rejected (daqp)")
         status = DAQP_EXIT_NAMES.get(exitflag, f"exit flag {exitflag} (daqp)")
-        ok = exitflag == 1 and worst <= FEASIBILITY_TOL
+        ok = exitflag == EXIT_OPTIMAL and worst <= FEASIBILITY_TOL
         y = workspace.lam.copy()
         x = workspace.x.copy() if ok else None
         if exitflag < 0:
