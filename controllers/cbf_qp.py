@@ -43,9 +43,9 @@ their Python fill).
 
 Solving is :mod:`controllers.qp_solvers`' business: by default DAQP (a
 dual active-set method, warm-started from the previous step's active set,
-exact to rounding; through its C API, :mod:`controllers.daqp_c`), with OSQP (the design card's solver) as the fallback
-for any step DAQP does not settle, or as the primary solver with
-``CbfQp(..., solver="osqp")``. A solution is accepted only when it meets
+exact to rounding; through its C API, :mod:`controllers.daqp_c`), with
+OSQP (the design card's solver) as the fallback for any step DAQP does not
+settle, or as the primary solver with ``CbfQp(..., solver="osqp")``. A solution is accepted only when it meets
 every row to FEASIBILITY_TOL.
 """
 
