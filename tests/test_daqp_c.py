@@ -131,3 +131,33 @@ def test_a_layout_mismatch_falls_back_to_the_wrapper(monkeypatch: pytest.MonkeyP
     assert not solver.uses_c_api and solution.x is not None
     reference = DaqpSolver(p_diag, equality, use_c_api=False).solve(A, lower, upper)
     np.testing.assert_array_equal(solution.x, reference.x)
+
+
+def test_the_numpy_path_without_numba_gives_the_compiled_answers(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without numba, DaqpWorkspace.solve clips and checks with numpy around the
+    same two C calls: the same x, duals, flags and iteration counts as the
+    compiled function, step for step (the violation to rounding: a dot
+    product's order)."""
+    if daqp_c.compiled_update_and_solve is None:
+        pytest.skip("numba is not installed: only the numpy path exists")
+    rng = np.random.default_rng(21)
+    p_diag, A, lower, upper, equality = random_qp(rng)
+    sense = np.where(equality, EQUALITY_SENSE, 0)
+    compiled = DaqpWorkspace(p_diag, sense, DAQP_SETTINGS["primal_tol"])
+    plain = DaqpWorkspace(p_diag, sense, DAQP_SETTINGS["primal_tol"])
+    compiled.setup(A, lower, upper)
+    plain.setup(A, lower, upper)
+    for _ in range(30):
+        a = compiled.solve(A, lower, upper)
+        with monkeypatch.context() as patch:
+            patch.setattr(daqp_c, "compiled_update_and_solve", None)
+            b = plain.solve(A, lower, upper)
+        assert a[0] == b[0] and a[1] == b[1] and a[3] == b[3]
+        assert a[2] == pytest.approx(b[2], abs=1e-12)
+        np.testing.assert_array_equal(compiled.x, plain.x)
+        np.testing.assert_array_equal(compiled.lam, plain.lam)
+        if a[0] < 0:  # as DaqpSolver does after a failed solve
+            compiled.setup(A, lower, upper)
+            plain.setup(A, lower, upper)
+        A, lower, upper = perturbed(rng, A, lower, upper)
