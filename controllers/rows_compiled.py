@@ -4,8 +4,8 @@
 step. The row families of :mod:`controllers.cbf_rows` do it in Python
 floats, appending to lists that are written with one call per buffer
 (58 us a step on the paper states here, 94 us with the safety rows and
-the sampled-data bound, measured alone: most of a QP step; compiled, 9-10
-us, most of it numba's argument dispatch).
+the sampled-data bound, measured alone: most of a QP step; compiled, 8.6
+and 9.8 us a call from Python).
 :func:`fill_ring_rows` writes the same rows straight into the buffers, for
 every family whose rows depend only on the ring and on discs:
 
