@@ -316,7 +316,7 @@ class CbfQp:
              if f.barrier] or [np.zeros(0, dtype=int)])
         if self._barrier_rows.size and np.array_equal(
                 self._barrier_rows, np.arange(self._barrier_rows[0], self._barrier_rows[-1] + 1)):
-            # Consecutive families: a slice reads them as a view (barrier_rows()
+            # Consecutive families: a slice reads them as a view (barrier_views()
             # runs at every physics control step), not through a fancy index.
             self._barrier_rows = slice(int(self._barrier_rows[0]), int(self._barrier_rows[-1]) + 1)
         self._relaxed = np.zeros(self.num_rows)
@@ -523,6 +523,16 @@ class CbfQp:
         [m/s]; copies."""
         rows = self._barrier_rows
         return self._A[rows, :8].copy(), self._upper[rows].copy()
+
+    def barrier_views(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`barrier_rows` without the copies when the barrier families
+        are consecutive (views into the row buffers, valid until the next
+        solve; the physics loop reads them once per control period and must
+        not write them), else the copies."""
+        rows = self._barrier_rows
+        if isinstance(rows, slice):
+            return self._A[rows, :8], self._upper[rows]
+        return self.barrier_rows()
 
     def _relax(self) -> bool:
         """Raise the sampled-data bounds of the barrier rows to 0 (u = 0

@@ -36,6 +36,67 @@ from __future__ import annotations
 
 import numpy as np
 
+from controllers.compiled import COMPILED_AVAILABLE, jit
+
+DOT_ROUNDING = 1e-14
+"""Relative bound used by the compiled fast path on how far a sequential
+8-term dot product can differ from numpy's (BLAS) one: both are within
+gamma_8 sum |a_i v_i| (gamma_8 = 8 eps / (1 - 8 eps) = 1.8e-15) of the exact
+value (Higham, "Accuracy and Stability of Numerical Algorithms", 2nd ed.,
+eq. (3.5)), so the difference is below 2 gamma_8 sum |a_i v_i| < 1e-14 sum."""
+
+
+def _command_inside(value: np.ndarray, u: np.ndarray, u_held: np.ndarray,
+                    velocity: np.ndarray, integrate: bool, step: float, limit: float,
+                    command_limit: float, A: np.ndarray, upper: np.ndarray,
+                    command: np.ndarray) -> bool:
+    """:meth:`VelocityIntegral.command`'s common case in scalar code.
+
+    Writes v_ref into ``command`` (N, 2) and z into ``value`` (N, 2) and
+    returns True when the command meets every barrier row A vec(v) <= upper
+    by more than the rounding of the dot product (:data:`DOT_ROUNDING`), so
+    that numpy's ``A @ v - upper > 0`` is False for every row as well and the
+    numpy method would return this command unchanged. Returns False, having
+    written nothing, otherwise (a row is met too closely or left, or a value
+    is NaN); the caller then runs the numpy method. Each float is the
+    numpy method's: the same IEEE operations in the same order, and clip
+    as ``np.minimum(np.maximum(x, -c), c)`` (NaN kept).
+    """
+    n = u.shape[0]
+    for i in range(n):
+        for j in range(2):
+            z = value[i, j]
+            if integrate:
+                z = z + step * (u_held[i, j] - velocity[i, j])
+                if z < -limit:
+                    z = -limit
+                if z > limit:
+                    z = limit
+            c = u[i, j] + z
+            if c < -command_limit:
+                c = -command_limit
+            if c > command_limit:
+                c = command_limit
+            command[i, j] = c
+    for r in range(A.shape[0]):
+        dot = 0.0
+        size = 0.0
+        for i in range(n):
+            for j in range(2):
+                term = A[r, 2 * i + j] * command[i, j]
+                dot += term
+                size += abs(term)
+        if not dot + DOT_ROUNDING * size < upper[r]:  # NaN lands here too
+            return False
+    for i in range(n):
+        for j in range(2):
+            value[i, j] = command[i, j] - u[i, j]
+    return True
+
+
+_command_inside_compiled = jit(_command_inside) if COMPILED_AVAILABLE else None
+_NO_ROWS = (np.zeros((0, 8)), np.zeros(0))
+
 
 class VelocityIntegral:
     """Clamped, back-calculated integral of u - v, one per vehicle and axis.
@@ -46,10 +107,13 @@ class VelocityIntegral:
         period: Control period T [s].
         command_limit: u_max [m/s], the box of eq. (2) applied to v_ref.
         n_vehicles: N.
+        compiled: Run the common case (the command meets every barrier row
+            with room) as one compiled call, :func:`_command_inside`, when
+            numba is installed; the floats are those of the numpy method.
     """
 
     def __init__(self, gain: float, limit: float, period: float, command_limit: float,
-                 n_vehicles: int = 4) -> None:
+                 n_vehicles: int = 4, compiled: bool = True) -> None:
         if gain < 0 or limit < 0 or period <= 0 or command_limit <= 0:
             raise ValueError(f"VelocityIntegral: need gain >= 0, limit >= 0, period > 0, "
                              f"command_limit > 0; got gain={gain!r}, limit={limit!r}, "
@@ -59,6 +123,7 @@ class VelocityIntegral:
         self._command_limit = command_limit
         self.value = np.zeros((n_vehicles, 2))
         """z, shape (N, 2) [m/s]."""
+        self._inside = _command_inside_compiled if compiled else None
 
     def command(self, u: np.ndarray, u_held: np.ndarray | None,
                 velocity: np.ndarray | None,
@@ -78,6 +143,15 @@ class VelocityIntegral:
         """
         if not self._step:
             return u
+        inside = self._inside
+        if inside is not None:
+            command = np.empty_like(u)
+            integrate = u_held is not None
+            A, upper = _NO_ROWS if barriers is None else barriers
+            if inside(self.value, u, u_held if integrate else u, velocity if integrate else u,
+                      integrate, self._step, self._limit, self._command_limit, A, upper,
+                      command):
+                return command
         # np.minimum(np.maximum(.)) is np.clip (NaN included) at a third of its
         # call overhead; this runs once per control period in the physics loop.
         z = self.value

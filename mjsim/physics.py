@@ -20,7 +20,6 @@ only what the controllers read (:mod:`mjsim.disturbance`).
 from __future__ import annotations
 
 import contextlib
-import math
 import time
 from dataclasses import dataclass
 
@@ -42,12 +41,8 @@ from mjsim.guidance import escape_extra, escape_params, guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
 from mjsim.physics_log import PhysicsSamples
 from mjsim.runlog import RunLog
+from mjsim.sample_reader import SampleReader
 from mjsim.scenario import Scenario
-
-_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
-             mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_INERTIA,
-             mujoco.mjtWarning.mjWARN_CNSTRFULL, mujoco.mjtWarning.mjWARN_CONTACTFULL)
-_WARNING_INDEX = np.array([int(w) for w in _WARNINGS])
 
 
 @dataclass(frozen=True)
@@ -107,7 +102,6 @@ class Plant:
         self.actuator_index = ids.actuators.ravel()
         self._hardpoint_site_ids = [int(site) for site in ids.hardpoint_sites]
         self._velocity_buffer = np.zeros(6)
-        self._warning_counts = self.data.warning.number  # a live view of MuJoCo's counters
         self.payload_mass = effective_payload_mass(payload_mass)
         if self.model.na:  # motor lag: the rotors start at the hover thrust
             hover = (self.params.mass + self.payload_mass / 4) * GRAVITY / 4
@@ -138,14 +132,6 @@ class Plant:
             mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, site, buffer, 0)
             out[k] = buffer[3:]
         return out
-
-    def warnings(self) -> list[str]:
-        """Names of the MuJoCo warnings raised so far (cheap when there are none)."""
-        counts = self._warning_counts
-        if not counts[_WARNING_INDEX].any():
-            return []
-        return [f"MuJoCo warning {w.name} ({counts[int(w)]}x)" for w in _WARNINGS
-                if counts[int(w)] > 0]
 
 
 def flight_gains(scenario: Scenario, compensation: str) -> FlightGains:
@@ -197,6 +183,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                                 command_limit=g.u_max)
 
     hardpoint_sites = _as_slice(np.asarray(ids.hardpoint_sites))  # a view per step, not a copy
+    reader = SampleReader(model, data, ids.hardpoint_sites)
     events: list[str] = []
     unstable = False
     qpos, qvel = data.qpos, data.qvel
@@ -214,7 +201,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     rotor_ctrl = plant.rotor_ctrl_view()
     command = GuidanceInput(guide, period, d, plant.hardpoints()[:, :2], use_reference=use_reference,
                             lag=lag, anchor=anchor, tracking=tracking, integral=integral,
-                            barrier_rows=qp.barrier_rows if options.with_safety else None)
+                            barrier_rows=qp.barrier_views if options.with_safety else None)
 
     period_loop = resolve_period_loop(options.period_loop, kernel_name,
                                       disturbed=air is not None or sensors is not None)
@@ -226,9 +213,16 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         n = samples
         mujoco.mj_step1(model, data)  # the first period's first half (see mjsim.control_period)
         for k in range(samples):
-            hard = log.hardpoints[k]
-            hard[:] = plant.hardpoints()
-            velocity = plant.hardpoint_velocities(out=log.velocity[k])
+            hard, velocity = log.hardpoints[k], log.velocity[k]
+            sound = reader.read(hard, velocity)  # the state after the last period's mj_step1
+            if k and not sound:  # MuJoCo warned, or the state is not finite, in period k - 1
+                unstable = True
+                problems = reader.warnings()
+                # MuJoCo resets data after a bad acceleration, so name the period instead.
+                events.append(f"t={log.t[k - 1]:.3f}..{log.t[k - 1] + period:.3f} s: simulation "
+                              "unstable: " + ("; ".join(problems) or "non-finite state"))
+                n = k  # samples 0..k-1 were logged before the bad steps
+                break
             if sensors is not None:  # the controllers see the measurement, the log keeps the truth
                 sensors.update()
                 sensors.kinematics()
@@ -269,14 +263,6 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             control_period.run(log.step_xy[k])
             if air is not None:
                 log.air[k], log.drag[k] = control_period.mean_air, control_period.mean_force
-            problems = plant.warnings()
-            if problems or not math.isfinite(qpos.sum()):  # NaN and inf propagate into the sum
-                unstable = True
-                # MuJoCo resets data after a bad acceleration, so name the period instead.
-                events.append(f"t={log.t[k]:.3f}..{log.t[k] + period:.3f} s: simulation "
-                              "unstable: " + ("; ".join(problems) or "non-finite state"))
-                n = k + 1  # samples 0..k were logged before the bad steps
-                break
     wall = time.perf_counter() - start
     fallbacks = int(log.fallback[:n].sum())
     if fallbacks > len([e for e in events if "QP" in e]):

@@ -7,10 +7,12 @@ products, and the least change is compared with a brute-force search.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controllers.velocity_integral import VelocityIntegral
+from controllers.compiled import COMPILED_AVAILABLE
+from controllers.velocity_integral import DOT_ROUNDING, VelocityIntegral
 
 U_MAX = 1.0
 
@@ -67,3 +69,57 @@ def test_one_violated_row_is_restored_by_the_least_change() -> None:
     inside = np.all(np.abs(samples) <= U_MAX, axis=1)
     nearest = np.linalg.norm(samples[inside] - v, axis=1).min()
     assert np.linalg.norm(expected - v) <= nearest + 1e-12
+
+
+@pytest.mark.skipif(not COMPILED_AVAILABLE, reason="numba is not installed")
+def test_velocity_integral_compiled_path_is_the_numpy_method_bit_for_bit() -> None:
+    """VelocityIntegral's compiled common case (controllers.velocity_integral.
+    _command_inside) against the numpy method, over random sequences of QP
+    outputs, measured velocities and barrier rows: commands and z equal bit
+    for bit, NaN included. The rows are drawn so that every case occurs: the
+    command deep inside every row (the compiled answer), rows u meets with
+    no room, which the integral leaves (the numpy projection), and commands
+    within the dot product's rounding of a row (the guard hands them to numpy)."""
+    rng = np.random.default_rng(11)
+    outcomes = {True: 0, False: 0}
+    for sequence in range(30):
+        gain, limit, u_max = rng.uniform(0.5, 4.0), rng.uniform(0.05, 0.6), 1.0
+        fast = VelocityIntegral(gain, limit, 0.01, command_limit=u_max)
+        slow = VelocityIntegral(gain, limit, 0.01, command_limit=u_max, compiled=False)
+        inside = fast._inside
+
+        def counted(*args, _inside=inside):
+            result = _inside(*args)
+            outcomes[result] += 1
+            return result
+
+        fast._inside = counted
+        u_held = None
+        for period in range(60):
+            u = rng.uniform(-u_max, u_max, size=(4, 2)) * rng.choice([0.2, 1.0])
+            velocity = u + rng.normal(scale=0.3, size=(4, 2))
+            if period % 29 == 7:
+                velocity[1, 0] = np.nan
+            rows = rng.integers(0, 14)
+            A = rng.normal(size=(rows, 8)) * rng.choice([0.1, 1.0, 5.0], size=(rows, 1))
+            room = (np.full(rows, 10.0) if period % 2 else
+                    rng.choice([0.0, 1e-3, 10.0], size=rows))  # every other period: room
+            upper = A @ u.reshape(-1) + room
+            barriers = None if period % 17 == 3 else (A, upper)
+            if barriers is not None and period % 11 == 5 and rows:
+                # A row the numpy command would meet within the rounding guard:
+                # place it on the command the numpy method is about to give.
+                probe = VelocityIntegral(gain, limit, 0.01, command_limit=u_max, compiled=False)
+                probe.value = slow.value.copy()
+                v = probe.command(u, u_held, velocity).reshape(-1)
+                if np.isfinite(v).all():
+                    upper = upper.copy()
+                    upper[0] = A[0] @ v + 0.5 * DOT_ROUNDING * np.abs(A[0] * v).sum()
+                    upper[0] = max(upper[0], A[0] @ u.reshape(-1))  # u must meet the row
+                    barriers = (A, upper)
+            got = fast.command(u, u_held, None if u_held is None else velocity, barriers)
+            want = slow.command(u, u_held, None if u_held is None else velocity, barriers)
+            np.testing.assert_array_equal(got, want)
+            np.testing.assert_array_equal(fast.value, slow.value)
+            u_held = u
+    assert outcomes[True] > 300 and outcomes[False] > 100, outcomes
