@@ -208,7 +208,21 @@ def saturate_vehicle(collective: float, tau_x: float, tau_y: float, tau_z: float
         out[k] = min(max(base + fraction * tau_z * constants[row + 3], 0.0), t_max)
 
 
+def hold_reference(v_ref: np.ndarray, z_ref: np.ndarray, constants: np.ndarray,
+                   weight: float, reference: np.ndarray) -> None:
+    """The held force reference f_0 = (m_ff k_v v_ref, m_ff k_pz z_ref + m_ff g) [N]
+    of every vehicle into ``reference``'s REF_FX..REF_FZ columns, from v_ref
+    (N, 2) [m/s] and z_ref (N,) [m]: the floats of the numpy
+    :meth:`CompiledFlightKernel.set_reference` (product, then the weight added)."""
+    k_v, k_pz = constants[C_KV], constants[C_KPZ]
+    for i in range(reference.shape[0]):
+        reference[i, REF_FX] = v_ref[i, 0] * k_v
+        reference[i, REF_FY] = v_ref[i, 1] * k_v
+        reference[i, REF_FZ] = z_ref[i] * k_pz + weight
+
+
 if COMPILED_AVAILABLE:
+    compiled_hold_reference = jit(hold_reference)
     # error_model="numpy": a NaN state gives NaN thrusts (the runner reports the
     # non-finite state) instead of a ZeroDivisionError; no fastmath, so the
     # arithmetic is IEEE as written. saturate_vehicle is rebound to its
@@ -217,7 +231,7 @@ if COMPILED_AVAILABLE:
     compiled_flight_law = jit(flight_law)
     """:func:`flight_law` compiled (same signature)."""
 else:
-    compiled_flight_law = None
+    compiled_flight_law = compiled_hold_reference = None
 
 
 class CompiledFlightKernel:
@@ -284,6 +298,10 @@ class CompiledFlightKernel:
         """Hold new references until the next call: v_ref (N, 2) [m/s], z_ref
         (N,) [m], a_ref (N, 2) [m/s^2] or None, exactly as
         :meth:`FastFlightKernel.set_reference` takes them."""
+        if a_ref is None and compiled_hold_reference is not None:  # one call: the physics loop's
+            compiled_hold_reference(v_ref, z_ref, self._constants, self._weight, self._reference)
+            self._ready = True
+            return
         f_xy, f_z = self._reference_f_xy, self._reference_f_z
         np.multiply(v_ref, self._constants[C_KV], out=f_xy)
         if a_ref is not None and self._gain_a:

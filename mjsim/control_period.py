@@ -108,9 +108,9 @@ class ControlPeriod:
         self.obstacle_geoms, self.moving_geoms = obstacle_geoms, moving_geoms
         self.air, self.sensors, self.ctrl_log = air, sensors, ctrl_log
         self.touching: set[tuple[int, int]] = set()
-        self.saturated = 0
-        self.contact_events = 0
-        self.steps = 0
+        self._saturated = 0
+        self._contact_events = 0
+        self._steps = 0
         self.mean_force = np.zeros((0, 3)) if air is None else np.zeros_like(air.force)
         self.mean_air = np.zeros(2)
         self.callback: PeriodCallback | None = None
@@ -119,6 +119,20 @@ class ControlPeriod:
             self.callback = PeriodCallback(model, data, substeps, compiled_law, hardpoint_sites,
                                            obstacle_geoms, moving_geoms, ctrl_log)
 
+    # The counters: the Python loop's own, or read from the callback's
+    # context when asked (not once per period).
+    @property
+    def saturated(self) -> int:
+        return self.callback.saturated if self.callback is not None else self._saturated
+
+    @property
+    def contact_events(self) -> int:
+        return self.callback.contact_events if self.callback is not None else self._contact_events
+
+    @property
+    def steps(self) -> int:
+        return self.callback.steps if self.callback is not None else self._steps
+
     def run(self, period_xy: np.ndarray) -> None:
         """Take the period's steps, writing the hardpoints' xy of the state
         each step starts from into ``period_xy`` (substeps, 4, 2) [m]."""
@@ -126,8 +140,6 @@ class ControlPeriod:
         if callback is not None:
             callback.run()
             period_xy[:] = callback.period_xy
-            self.saturated, self.contact_events = callback.saturated, callback.contact_events
-            self.steps = callback.steps
             mujoco.mj_step1(self.model, self.data)  # the next period's first half
             return
         model, data, flight_step = self.model, self.data, self.flight_step
@@ -140,10 +152,10 @@ class ControlPeriod:
         for j in range(self.substeps):
             if j and sensors is not None:  # the period's first step was measured for the QP
                 sensors.update()
-            self.saturated += flight_step()  # writes the rotor thrusts into data.ctrl
+            self._saturated += flight_step()  # writes the rotor thrusts into data.ctrl
             if ctrl_log is not None:
-                ctrl_log[self.steps] = data.ctrl
-            self.steps += 1
+                ctrl_log[self._steps] = data.ctrl
+            self._steps += 1
             if air is not None:
                 air.apply()
                 self.mean_force += air.force
@@ -152,7 +164,7 @@ class ControlPeriod:
             period_xy[j] = site_xpos[sites, :2]
             finish_step = mujoco.mj_step
             if data.ncon:  # contacts of the state the step started from, as with mj_step
-                self.contact_events += self._new_contacts()
+                self._contact_events += self._new_contacts()
             elif self.touching:
                 self.touching.clear()
         if air is not None:

@@ -262,3 +262,24 @@ def test_disabled_jit_is_not_reported_as_compiled() -> None:
                           text=True, timeout=120, check=False,
                           env={**os.environ, "NUMBA_DISABLE_JIT": "1"})
     assert done.returncode == 0, done.stderr
+
+
+@needs_numba
+def test_held_reference_is_the_numpy_products_bit_for_bit() -> None:
+    """set_reference's one compiled call (hold_reference) writes the floats of
+    the numpy expressions it replaces, m_ff k_v v_ref and m_ff k_pz z_ref +
+    m_ff g, for random references (strided views included: the runner passes
+    slices of its log), and the other columns stay as they were."""
+    n = 4
+    kernel = CompiledFlightKernel(_controller(n), np.array([0.0, 1.0, -2.0, 3.0]))
+    rng = np.random.default_rng(21)
+    constant_columns = kernel._reference[:, 3:].copy()
+    for _ in range(50):
+        v_ref = rng.normal(size=(n, 3))[:, :2] * rng.choice([1e-3, 1.0, 1e3])
+        z_ref = rng.normal(size=n) * 5.0
+        kernel.set_reference(v_ref, z_ref)
+        c = kernel._constants
+        np.testing.assert_array_equal(kernel._reference[:, :2], v_ref * c[flight_compiled.C_KV])
+        np.testing.assert_array_equal(kernel._reference[:, 2],
+                                      z_ref * c[flight_compiled.C_KPZ] + kernel._weight)
+        np.testing.assert_array_equal(kernel._reference[:, 3:], constant_columns)
