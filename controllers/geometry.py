@@ -10,6 +10,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from controllers.compiled import COMPILED_AVAILABLE, jit
+
 EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])
 """Ring edges (1,2), (2,3), (3,4), (4,1) as zero-based index pairs, shape (4, 2)."""
 
@@ -174,8 +176,9 @@ def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
     holds exactly; the runners use this to put the ring back on the
     edge-length manifold.
 
-    Written in Python floats (the runners call it once per control step, and
-    at this size a numpy call costs more than the arithmetic): row r of J
+    Written in scalar floats (the runners call it once per control step, and
+    at this size a numpy call costs more than the arithmetic), compiled by
+    numba when it is installed (:func:`_project`): row r of J
     is the edge r = (r, r + 1) with unit vector n_r = unit(p_r - p_(r+1)),
     +n_r on UAV r and -n_r on UAV r + 1 (indices mod 4), so
     J J^T = 2 I - C, C_(r, r+1) = C_(r+1, r) = <n_r, n_(r+1)> (cyclic), and
@@ -191,29 +194,42 @@ def project_edges(p: np.ndarray, d: float, iterations: int = 2) -> np.ndarray:
         zero-length edge, or an exactly zero pivot of J J^T), as for a
         non-finite input.
     """
-    try:
-        return _project_edges(p, d, iterations)
-    except ZeroDivisionError:
-        return np.full((4, 2), np.nan)
+    x0, y0, x1, y1, x2, y2, x3, y3 = (_project_compiled if _project_compiled is not None
+                                      else _project)(*p.ravel().tolist(), d, iterations)
+    return np.array([[x0, y0], [x1, y1], [x2, y2], [x3, y3]])
 
 
-def _project_edges(p: np.ndarray, d: float, iterations: int) -> np.ndarray:
-    """:func:`project_edges`; raises ZeroDivisionError on a degenerate ring."""
-    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = p.tolist()
-    sqrt = math.sqrt
+_DEGENERATE = (math.nan,) * 8
+"""What :func:`_project` returns for a degenerate ring (every coordinate NaN)."""
+
+
+def _project(x0: float, y0: float, x1: float, y1: float, x2: float, y2: float, x3: float,
+             y3: float, d: float, iterations: int) -> tuple[float, ...]:
+    """:func:`project_edges` on the UAVs' coordinates [m]: the projected ones,
+    (x0, y0, ..., y3), or :data:`_DEGENERATE` where a divisor is exactly 0
+    (a zero-length edge, or a zero pivot of J J^T). Scalar code, compiled
+    by numba when installed (the same IEEE operations: bit for bit)."""
     for _ in range(iterations):
         # Edges r = (r, r + 1): unit vectors n_r and residuals c_r = |p_r,r+1| - d.
         ex, ey = x0 - x1, y0 - y1
-        n = sqrt(ex * ex + ey * ey)
+        n = math.sqrt(ex * ex + ey * ey)
+        if n == 0.0:
+            return _DEGENERATE
         ax0, ay0, c0 = ex / n, ey / n, n - d
         ex, ey = x1 - x2, y1 - y2
-        n = sqrt(ex * ex + ey * ey)
+        n = math.sqrt(ex * ex + ey * ey)
+        if n == 0.0:
+            return _DEGENERATE
         ax1, ay1, c1 = ex / n, ey / n, n - d
         ex, ey = x2 - x3, y2 - y3
-        n = sqrt(ex * ex + ey * ey)
+        n = math.sqrt(ex * ex + ey * ey)
+        if n == 0.0:
+            return _DEGENERATE
         ax2, ay2, c2 = ex / n, ey / n, n - d
         ex, ey = x3 - x0, y3 - y0
-        n = sqrt(ex * ex + ey * ey)
+        n = math.sqrt(ex * ex + ey * ey)
+        if n == 0.0:
+            return _DEGENERATE
         ax3, ay3, c3 = ex / n, ey / n, n - d
         # J J^T = [[2, m01, 0, m30], [m01, 2, m12, 0], [0, m12, 2, m23], [m30, 0, m23, 2]].
         m01 = -(ax0 * ax1 + ay0 * ay1)
@@ -224,13 +240,19 @@ def _project_edges(p: np.ndarray, d: float, iterations: int) -> np.ndarray:
         f1, f3 = 0.5 * m01, 0.5 * m30
         a11, a13, b1 = 2.0 - f1 * m01, -f1 * m30, c1 - f1 * c0
         a31, a33, b3 = -f3 * m01, 2.0 - f3 * m30, c3 - f3 * c0
+        if a11 == 0.0:
+            return _DEGENERATE
         # Column 1 (rows 2 and 3).
         f2, g3 = m12 / a11, a31 / a11
         a22, a23, b2 = 2.0 - f2 * m12, m23 - f2 * a13, c2 - f2 * b1
         a32, a33, b3 = m23 - g3 * m12, a33 - g3 * a13, b3 - g3 * b1
         # Column 2 (row 3), then back substitution: lam = (J J^T)^-1 c.
+        if a22 == 0.0:
+            return _DEGENERATE
         h3 = a32 / a22
         a33, b3 = a33 - h3 * a23, b3 - h3 * b2
+        if a33 == 0.0:
+            return _DEGENERATE
         l3 = b3 / a33
         l2 = (b2 - a23 * l3) / a22
         l1 = (b1 - m12 * l2 - a13 * l3) / a11
@@ -244,4 +266,7 @@ def _project_edges(p: np.ndarray, d: float, iterations: int) -> np.ndarray:
         y2 -= ay2 * l2 - ay1 * l1
         x3 -= ax3 * l3 - ax2 * l2
         y3 -= ay3 * l3 - ay2 * l2
-    return np.array([[x0, y0], [x1, y1], [x2, y2], [x3, y3]])
+    return x0, y0, x1, y1, x2, y2, x3, y3
+
+
+_project_compiled = jit(_project) if COMPILED_AVAILABLE else None

@@ -82,10 +82,12 @@ def run_kinematic(scenario: Scenario, duration: float | None = None,
             if len(events) < MAX_LOGGED_EVENTS:
                 events.append(f"t={t[k]:.3f} s: QP {result.status}; fallback u = 0")
         if k < steps:
-            moved = p + result.u * dt
-            p = project_edges(moved, d)
-            correction[k + 1] = float(np.max(np.linalg.norm(p - moved, axis=1)))
+            p = project_edges(p + result.u * dt, d)
     wall = time.perf_counter() - start
+    # The projection's correction at each step, |Pi(p + T u) - (p + T u)| over the
+    # UAVs, from the log (the same floats as per step, in one pass).
+    moved = p_log[:-1] + u_log[:-1] * dt
+    correction[1:] = np.max(np.linalg.norm(p_log[1:] - moved, axis=2), axis=1)
     if fallback.sum() > len(events):
         events.append(f"... {int(fallback.sum())} QP fallbacks in total")
     escape_record, escape_events = escape_extra(guide, escape is not None)

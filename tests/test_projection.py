@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
+from controllers import geometry
 from controllers.geometry import project_edges
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
@@ -185,6 +186,30 @@ def test_degenerate_ring_gives_nan_not_an_exception() -> None:
     non_finite[2, 1] = np.nan
     for p in (coincident, non_finite):
         assert np.isnan(project_edges(p, 2.0)).all()
+
+
+@pytest.mark.skipif(geometry._project_compiled is None, reason="numba is not installed")
+def test_compiled_projection_is_the_python_one_bit_for_bit() -> None:
+    """The numba build of the projection's scalar code against the same code
+    run by CPython, on 3000 random quadrilaterals (near and far from the
+    ring, crossed ones included), coincident UAVs, a NaN and an infinite
+    coordinate, and 0 to 3 iterations: the same floats, NaN for NaN."""
+    rng = np.random.default_rng(5)
+    states = [rng.normal(scale=scale, size=(4, 2)) + rhombus(2.0, 2.5, 0.2, np.zeros(2))
+              for scale in (1e-6, 1e-2, 1.0) for _ in range(1000)]
+    coincident = np.array([[0.0, 0.0], [0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
+    states += [coincident, coincident[[1, 2, 3, 0]]]
+    for bad in (np.nan, np.inf):
+        state = rhombus(2.0, 2.5, 0.3, np.array([4.0, 1.0]))
+        state[2, 1] = bad
+        states.append(state)
+    degenerate = 0
+    for k, p in enumerate(states):
+        args = (*p.ravel().tolist(), 2.0, k % 4)
+        python, compiled = geometry._project(*args), geometry._project_compiled(*args)
+        np.testing.assert_array_equal(np.array(compiled), np.array(python))
+        degenerate += bool(np.isnan(python).all())
+    assert degenerate >= 3  # coincident (one iterated), NaN, inf
 
 
 # ---------------------------------------------------------------- general configurations
