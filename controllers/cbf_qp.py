@@ -73,6 +73,7 @@ from controllers.cbf_rows import (
     VehiclePolygonRows,
 )
 from controllers.convex import ConvexObstacle
+from controllers.daqp_c import DaqpWorkspace
 from controllers.qp_solvers import (
     DAQP_STATUS,  # noqa: F401  (re-exported)
     FEASIBILITY_TOL,  # noqa: F401  (re-exported)
@@ -81,6 +82,12 @@ from controllers.qp_solvers import (
     DaqpSolver,
     OsqpSolver,
     QpSolution,
+)
+from controllers.qp_step_compiled import (
+    STAGE_BAD_STATE,
+    STAGE_SOLVED,
+    STEP_OUT_SIZE,
+    compiled_rows_and_solve,
 )
 from controllers.rows_compiled import NUM_CONSTANTS, compiled_fill_ring_rows
 from controllers.sampled_data import PROJECTION_SAFETY_FACTOR, ZohBounds, safe_input_scale
@@ -355,6 +362,12 @@ class CbfQp:
                                 use_public_api=use_public_api)
         self._primary = (DaqpSolver(self._p_diag, self._is_equality) if solver == "daqp"
                          else self._osqp)
+        self._fusable = (compiled_rows_and_solve is not None and self._kernel is not None
+                         and not self._kernel.python_families
+                         and isinstance(self._primary, DaqpSolver))
+        """A step can be one compiled call once DAQP's workspace is set up
+        (:meth:`_assemble_and_solve`)."""
+        self._step_out = np.zeros(STEP_OUT_SIZE)
         self.failures = 0
         self.osqp_fallbacks = 0
         """Steps (or relaxed re-solves) the primary DAQP solver did not
@@ -469,13 +482,17 @@ class CbfQp:
         barrier holds on the whole held period (``QpResult.zoh_scale``,
         :attr:`scaled_steps`).
         """
-        block, h_s = self._assemble(p)
+        workspace = self._fused_workspace()
+        if workspace is not None:
+            block, h_s, solution, rejected = self._assemble_and_solve(p, workspace)
+        else:
+            block, h_s = self._assemble(p)
+            rejected = ("non-finite state" if not np.isfinite(p).all()
+                        else None if self._rows_finite else "non-finite rows")
+            solution = None if rejected else self._solve_assembled()
         self.solves += 1
-        if not math.isfinite(float(p.sum())):  # NaN or inf: rows no solver can take
-            return self._rejected(block, h_s, "non-finite state")
-        if not self._rows_finite:
-            return self._rejected(block, h_s, "non-finite rows")
-        solution = self._solve_assembled()
+        if rejected is not None:  # rows no solver can take
+            return self._rejected(block, h_s, rejected)
         iterations = solution.iterations
         relaxed = False
         if solution.x is None and self._zoh is not None and self._relax():
@@ -492,6 +509,47 @@ class CbfQp:
         if self._zoh is not None and solution.x is not None:
             result.zoh_scale = self._certify(p, result)
         return result
+
+    def _fused_workspace(self) -> DaqpWorkspace | None:
+        """The DAQP workspace when this step can be one compiled call
+        (:mod:`controllers.qp_step_compiled`: every row family compiled, the
+        C-API workspace set up), else None."""
+        return self._primary.ready_workspace() if self._fusable else None
+
+    def _assemble_and_solve(self, p: np.ndarray, workspace: DaqpWorkspace
+                            ) -> tuple[np.ndarray, float, QpSolution | None, str | None]:
+        """_assemble, the state and row checks and _solve_assembled's DAQP step
+        at positions p (4, 2) [m], in one compiled call (the same floats and
+        the same decisions); OSQP still takes the step DAQP does not settle.
+
+        Returns:
+            (block, h_s, solution or None, the rejection reason or None).
+        """
+        kernel, out = self._kernel, self._step_out
+        c = kernel.constants
+        c[layout.TARGET_X], c[layout.TARGET_Y] = kernel.clf.target
+        first = workspace.take_first()
+        compiled_rows_and_solve(p, c, kernel.rows, kernel.discs, kernel.vehicle_discs, self._A,
+                                self._lower, self._upper, self._relaxed, kernel.block,
+                                kernel.vehicle_h, first, out, *workspace.c_arguments)
+        (h_s, lower_changed, rows_finite, nearest, stage, exitflag, iterations, violation,
+         update_flag) = out.tolist()
+        kernel.nearest_h = nearest
+        self._rows_finite = rows_finite == 1.0
+        if lower_changed:
+            self._lower_changed = True
+        block = kernel.block.copy()
+        if stage != STAGE_SOLVED:
+            workspace.restore_first(first)  # nothing was handed to DAQP
+            return block, h_s, None, ("non-finite state" if stage == STAGE_BAD_STATE
+                                      else "non-finite rows")
+        solution = self._primary.finish_c(self._A, int(exitflag), int(iterations), violation,
+                                          int(update_flag))
+        if solution.x is None:
+            self.osqp_fallbacks += 1
+            solution = self._osqp.solve(self._A, self._lower, self._upper, True)
+            self._lower_changed = False
+        return block, h_s, solution, None
 
     def _solve_assembled(self) -> QpSolution:
         """The primary solver, then OSQP if it was DAQP and failed, on the
@@ -606,7 +664,7 @@ class _RingRowsKernel:
     def __init__(self, qp: CbfQp, families: dict[type, RowFamily]) -> None:
         params, zoh = qp.params, qp._zoh
         self._qp = qp
-        self._clf: ClfTargetRows = families[ClfTargetRows]
+        self.clf: ClfTargetRows = families[ClfTargetRows]
         edges: EdgeRows = families[EdgeRows]
         shape: ShapeRows = families[ShapeRows]
         circle: ClfCircleRows = families[ClfCircleRows]
@@ -617,7 +675,7 @@ class _RingRowsKernel:
         c[layout.ETA], c[layout.DELTA_MIN], c[layout.DELTA_MAX] = (shape.eta, shape.delta_min,
                                                                    shape.delta_max)
         c[layout.U_MAX] = shape.u_max
-        c[layout.BETA_T] = self._clf.beta_T
+        c[layout.BETA_T] = self.clf.beta_T
         c[layout.STANDOFF], c[layout.BETA_C] = circle.standoff_radius, circle.beta_c
         c[layout.NORM_EPS] = NORM_EPS
         c[layout.GAMMA], c[layout.KAPPA] = discs.gamma, discs.kappa
@@ -631,51 +689,51 @@ class _RingRowsKernel:
                 relative = 2.0 * V  # sampled_data.projection_allowance's stretch
                 c[layout.STRETCH] = relative * relative * T * T / (2.0 * zoh.edge_length)
                 c[layout.SAFETY_FACTOR] = PROJECTION_SAFETY_FACTOR
-        self._constants = c
-        self._rows = np.array([qp.row_shape, qp.row_clf_target, qp.row_clf_circle,
+        self.constants = c
+        self.rows = np.array([qp.row_shape, qp.row_clf_target, qp.row_clf_circle,
                                qp.row_obstacles.start,
                                qp.row_vehicles.start if vehicles is not None else -1],
                               dtype=np.int64)
-        self._discs = np.array(discs.obstacles, dtype=float).reshape(-1, 3)
-        self._vehicle_discs = (np.array(vehicles.obstacles, dtype=float).reshape(-1, 3)
+        self.discs = np.array(discs.obstacles, dtype=float).reshape(-1, 3)
+        self.vehicle_discs = (np.array(vehicles.obstacles, dtype=float).reshape(-1, 3)
                                if vehicles is not None else np.zeros((0, 3)))
-        self._block = np.zeros((params.num_obstacles, 7))
-        self._vehicle_h = np.full(4 * len(self._discs) if vehicles is not None else 0, math.inf)
-        self._nearest = math.inf
+        self.block = np.zeros((params.num_obstacles, 7))
+        self.vehicle_h = np.full(4 * len(self.discs) if vehicles is not None else 0, math.inf)
+        self.nearest_h = math.inf
         # The convex-obstacle families: Python fill, at their own entries and rows.
-        self._python = [f for f in qp.families
+        self.python_families = [f for f in qp.families
                         if isinstance(f, (PolygonObstacleRows, VehiclePolygonRows))]
         flat, rows = [], []
         for family, block in zip(qp.families, qp.family_rows):
-            if family in self._python:
+            if family in self.python_families:
                 flat += [(block.start + r) * 10 + col for r, cols in enumerate(family.columns)
                          for col in cols]
                 rows += range(block.start, block.stop)
-        self._python_flat = np.array(flat, dtype=int)
-        self._python_rows = np.array(rows, dtype=int)
+        self.python_families_flat = np.array(flat, dtype=int)
+        self.python_families_rows = np.array(rows, dtype=int)
 
     def fill(self, p: np.ndarray) -> tuple[np.ndarray, float]:
         """CbfQp._assemble at positions p (4, 2) [m]: (block (M, 7), h_s)."""
-        qp, c = self._qp, self._constants
-        c[layout.TARGET_X], c[layout.TARGET_Y] = self._clf.target
-        h_s, lower_changed, qp._rows_finite, self._nearest = compiled_fill_ring_rows(
-            p, c, self._rows, self._discs, self._vehicle_discs, qp._A, qp._lower, qp._upper,
-            qp._relaxed, self._block, self._vehicle_h)
+        qp, c = self._qp, self.constants
+        c[layout.TARGET_X], c[layout.TARGET_Y] = self.clf.target
+        h_s, lower_changed, qp._rows_finite, self.nearest_h = compiled_fill_ring_rows(
+            p, c, self.rows, self.discs, self.vehicle_discs, qp._A, qp._lower, qp._upper,
+            qp._relaxed, self.block, self.vehicle_h)
         if lower_changed:
             qp._lower_changed = True
-        if self._python:
+        if self.python_families:
             try:
                 self._fill_python(p)
             except ZeroDivisionError:
                 qp._rows_finite = False
-        return self._block.copy(), h_s
+        return self.block.copy(), h_s
 
     def _fill_python(self, p: np.ndarray) -> None:
         """The convex-obstacle families' Python fill, at their rows."""
-        rows = self._python_rows
-        self._qp._fill_families(p, self._python, self._python_flat, rows, rows)
+        rows = self.python_families_rows
+        self._qp._fill_families(p, self.python_families, self.python_families_flat, rows, rows)
 
     def nearest(self) -> float:
         """The smallest h of the disc and vehicle-disc rows at the last fill [m]
         (inf without any; NaN propagates, so a degenerate state is always certified)."""
-        return self._nearest
+        return self.nearest_h

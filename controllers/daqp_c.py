@@ -259,6 +259,7 @@ class DaqpWorkspace:
         self._work = None
         self._problem = self._result = None
         self._first = True
+        self.c_arguments: tuple = ()
 
     @property
     def is_set_up(self) -> bool:
@@ -299,6 +300,11 @@ class DaqpWorkspace:
         self._problem_address = ctypes.addressof(problem)
         self._result_address = self._result_ints.ctypes.data
         self._first = True
+        self.c_arguments = (_UPDATE_AT, _SOLVE_AT, self._work_address, self._problem_address,
+                            self._result_address, self._result_ints, self.A, self.lower,
+                            self.upper, self.x)
+        """The workspace's arguments of a compiled step, in
+        :func:`controllers.qp_step_compiled.rows_and_solve`'s order."""
         return flag
 
     def _check_layout(self, words: np.ndarray, problem: Problem) -> None:
@@ -308,6 +314,16 @@ class DaqpWorkspace:
                 != (self.n, self.m, 0) or int(words[_WORK_SENSE // 8]) == 0):
             self.release()
             raise LayoutError("DAQPWorkspace fields are not where DAQP 0.11 keeps them")
+
+    def take_first(self) -> bool:
+        """Whether the next step is the first after set-up (it skips the LDP
+        update); the flag is then cleared, as :meth:`solve` clears it."""
+        first, self._first = self._first, False
+        return first
+
+    def restore_first(self, first: bool) -> None:
+        """Undo :meth:`take_first` for a step that handed DAQP nothing."""
+        self._first = first
 
     def solve(self, A: np.ndarray, lower: np.ndarray, upper: np.ndarray
               ) -> tuple[int, int, float, int]:
@@ -341,6 +357,7 @@ class DaqpWorkspace:
             _C["free_daqp_workspace"](address)
             _C["free_daqp_ldp"](address)
         self._work = self._problem = self._result = None
+        self.c_arguments = ()
 
     def __del__(self) -> None:
         if _C is not None:

@@ -178,7 +178,20 @@ class DaqpSolver:
             flag = workspace.setup(A, lower, upper)
             if flag < 0:
                 return self._failed(A, f"setup failed ({flag}) (daqp)")
-        exitflag, iterations, worst, update_flag = workspace.solve(A, lower, upper)
+        return self.finish_c(A, *workspace.solve(A, lower, upper))
+
+    def ready_workspace(self) -> DaqpWorkspace | None:
+        """The C-API workspace when it is set up (a step can then be taken on
+        it directly, :func:`controllers.qp_step_compiled.rows_and_solve`), else None."""
+        workspace = self._workspace
+        return workspace if self.uses_c_api and workspace is not None and workspace.is_set_up \
+            else None
+
+    def finish_c(self, A: np.ndarray, exitflag: int, iterations: int, worst: float,
+                 update_flag: int) -> QpSolution:
+        """The QpSolution of a C-API step that returned (exitflag, iterations,
+        violation, update_flag) (``DaqpWorkspace.solve``) on rows A."""
+        workspace = self._workspace
         if update_flag < 0:
             workspace.release()  # set up afresh next time
             return self._failed(A, "update rejected (daqp)")

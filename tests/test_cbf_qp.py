@@ -8,6 +8,7 @@ and differentiated numerically along p_dot = u; the rows' u-parts must match.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,10 +17,11 @@ import osqp
 import pytest
 
 from controllers.cbf_qp import DAQP_STATUS, EDGE_RHS_FLUSH, CbfQp, QpParams
-from controllers.daqp_c import DaqpWorkspace, row_violation
+from controllers.daqp_c import row_violation
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
 from controllers.osqp_session import OsqpSession, OsqpSolution
 from controllers.qp_solvers import DaqpSolver, QpSolution
+from controllers.qp_step_compiled import compiled_rows_and_solve
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
 from mjsim.runlog import RunLog
@@ -494,6 +496,24 @@ def daqp_failure(self, A, lower, upper, lower_changed=True) -> QpSolution:
     return QpSolution(None, np.full(A.shape[0], np.nan), "cycling (daqp)", 3)
 
 
+def fail_daqp(mp: pytest.MonkeyPatch) -> None:
+    """DAQP fails every step, on both of CbfQp's paths: the two calls
+    (DaqpSolver.solve) and the one compiled call (whose answer DaqpSolver.finish_c reads)."""
+    mp.setattr(DaqpSolver, "solve", daqp_failure)
+    mp.setattr(DaqpSolver, "finish_c", lambda self, A, *_: daqp_failure(self, A, None, None))
+
+
+def qp_on_path(params: QpParams, fused: bool) -> CbfQp:
+    """A CbfQp after one solve, on the one-call path (checked to be taken) or the two-call one."""
+    qp = CbfQp(params)
+    qp._fusable = qp._fusable and fused
+    qp.solve(PAPER_SQUARE)
+    if fused and qp._fused_workspace() is None:
+        pytest.skip("no compiled QP step here (numba, or DAQP's C API, missing)")
+    assert fused or qp._fused_workspace() is None
+    return qp
+
+
 @pytest.mark.parametrize("status_val, status, x", [
     (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, "primal infeasible", np.zeros(10)),
     (osqp.SolverStatus.OSQP_SOLVED, "solved", np.full(10, np.nan)),
@@ -521,13 +541,13 @@ def test_failed_solve_falls_back_to_zero(monkeypatch: pytest.MonkeyPatch, params
     assert not recovered.fallback and qp.failures == before[0] + 1
 
 
+@pytest.mark.parametrize("fused", [False, True])
 def test_default_chain_falls_back_when_daqp_and_osqp_both_fail(
-        monkeypatch: pytest.MonkeyPatch, params: QpParams) -> None:
+        monkeypatch: pytest.MonkeyPatch, params: QpParams, fused: bool) -> None:
     """With DAQP failing on every step, OSQP takes each; when OSQP fails too, each
-    step is the counted u = 0 fallback."""
-    qp = CbfQp(params)
-    qp.solve(PAPER_SQUARE)
-    monkeypatch.setattr(DaqpSolver, "solve", daqp_failure)
+    step is the counted u = 0 fallback (on both of CbfQp's paths)."""
+    qp = qp_on_path(params, fused)
+    fail_daqp(monkeypatch)
     monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None: fake_solution(
         osqp.SolverStatus.OSQP_MAX_ITER_REACHED, "maximum iterations reached",
         np.full(10, np.nan), np.full(qp.num_rows, np.nan)))
@@ -540,14 +560,14 @@ def test_default_chain_falls_back_when_daqp_and_osqp_both_fail(
     assert qp.failures == qp.osqp_fallbacks == len(states)
 
 
+@pytest.mark.parametrize("fused", [False, True])
 def test_daqp_failure_is_recovered_by_osqp(monkeypatch: pytest.MonkeyPatch,
-                                           params: QpParams) -> None:
+                                           params: QpParams, fused: bool) -> None:
     """A step DAQP does not settle goes to OSQP: not a fallback, Clarabel's optimum
     (to OSQP's 5e-7 residuals), counted in osqp_fallbacks; the next step is DAQP's."""
-    qp = CbfQp(params)
-    qp.solve(PAPER_SQUARE)
+    qp = qp_on_path(params, fused)
     with monkeypatch.context() as mp:
-        mp.setattr(DaqpSolver, "solve", daqp_failure)
+        fail_daqp(mp)
         result = qp.solve(PAPER_SQUARE)
     assert not result.fallback and qp.failures == 0 and qp.osqp_fallbacks == 1
     assert result.status == "solved"
@@ -571,30 +591,33 @@ class _GarbageModel:
         return x, 0.0, 1, {"lam": np.zeros(self.m), "iterations": 1}
 
 
-@pytest.mark.parametrize("solver", ["daqp", "daqp-c", "osqp"])
+@pytest.mark.parametrize("solver", ["daqp", "daqp-c", "daqp-c-fused", "osqp"])
 def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.MonkeyPatch,
                                                             params: QpParams, solver: str) -> None:
     """The solver says "solved" but x violates the rows: the result is either the
     fallback or a point that meets every row (another solve may recover one); never
     the garbage. "daqp" is DAQP through daqp.Model, "daqp-c" through its C API
-    (controllers.daqp_c), whose answer is replaced after the real solve."""
-    qp = CbfQp(params, solver=solver.removesuffix("-c"))
-    if solver == "daqp":
-        qp._primary.uses_c_api = False
-    qp.solve(PAPER_SQUARE)
-    if solver == "daqp":
-        qp._primary._model = _GarbageModel(qp.num_rows)
-    elif solver == "daqp-c":
+    (controllers.daqp_c) in two calls, "daqp-c-fused" in CbfQp's one compiled call
+    (controllers.qp_step_compiled); the C answer is replaced after the real solve."""
+    if solver.startswith("daqp-c"):
+        qp = qp_on_path(params, fused=solver.endswith("fused"))
         if not qp._primary.uses_c_api:
             pytest.skip("the installed DAQP is not one whose C structs controllers.daqp_c knows")
-        real_solve = DaqpWorkspace.solve
+        real_finish = DaqpSolver.finish_c
 
-        def garbage_solve(self, A, lower, upper):
-            exitflag, iterations, _, update_flag = real_solve(self, A, lower, upper)
-            self.x[:] = np.r_[np.full(8, 5.0), -1.0, -1.0]
-            return exitflag, iterations, row_violation(A, lower, upper, self.x), update_flag
-        monkeypatch.setattr(DaqpWorkspace, "solve", garbage_solve)
+        def garbage_finish(self, A, exitflag, iterations, worst, update_flag):
+            self._workspace.x[:] = np.r_[np.full(8, 5.0), -1.0, -1.0]
+            worst = row_violation(A, qp._lower, qp._upper, self._workspace.x)
+            return real_finish(self, A, exitflag, iterations, worst, update_flag)
+        monkeypatch.setattr(DaqpSolver, "finish_c", garbage_finish)
     else:
+        qp = CbfQp(params, solver=solver)
+        if solver == "daqp":
+            qp._primary.uses_c_api = False
+        qp.solve(PAPER_SQUARE)
+    if solver == "daqp":
+        qp._primary._model = _GarbageModel(qp.num_rows)
+    elif solver == "osqp":
         garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
         monkeypatch.setattr(OsqpSession, "solve", lambda self, eps=None, max_iter=None:
                             fake_solution(osqp.SolverStatus.OSQP_SOLVED, "solved", garbage,
@@ -877,3 +900,43 @@ def test_barrier_rows_are_copies_of_the_named_barrier_rows(safety_params: QpPara
     A[:] = np.nan
     upper[:] = np.nan
     assert np.isfinite(qp.barrier_rows()[0]).all() and np.isfinite(qp.barrier_rows()[1]).all()
+
+
+@pytest.mark.parametrize("which", ["plain", "safety", "sampled"])
+def test_one_call_step_is_the_two_call_step_bit_for_bit(which: str, paper_log: RunLog,
+                                                        params: QpParams,
+                                                        safety_params: QpParams) -> None:
+    """CbfQp's one compiled call (controllers.qp_step_compiled: rows, checks and
+    the DAQP step) against its two-call path, step for step on the paper run's
+    states, perturbed ones, a NaN state and coincident UAVs (non-finite rows)
+    in between: every field of every result and every counter equal."""
+    chosen = {"plain": params, "safety": safety_params,
+              "sampled": replace(safety_params, sampled_data_period=0.01)}[which]
+    one, two = CbfQp(chosen), CbfQp(chosen)
+    two._fusable = False
+    rng = np.random.default_rng(17)
+    states = []
+    for k, p in enumerate(paper_log.p[::4]):
+        states.append(p)
+        if k % 50 == 10:
+            nan_state = p.copy()
+            nan_state[2, 1] = np.nan
+            coincident = p.copy()
+            coincident[1] = coincident[0]
+            states += [nan_state, coincident, p + rng.normal(scale=0.05, size=(4, 2))]
+    taken = 0
+    for k, p in enumerate(states):
+        taken += one._fused_workspace() is not None
+        a, b = one.solve(p), two.solve(p)
+        for field_name in ("u", "slack", "y", "lambda_weights", "lambda_points", "h_obstacle",
+                           "h_polygon"):
+            np.testing.assert_array_equal(getattr(a, field_name), getattr(b, field_name),
+                                          err_msg=f"{field_name}, state {k}")
+        assert (a.status, a.fallback, a.iterations, a.zoh_scale, a.relaxed) == (
+            b.status, b.fallback, b.iterations, b.zoh_scale, b.relaxed), k
+        assert a.h_shape == b.h_shape or (math.isnan(a.h_shape) and math.isnan(b.h_shape))
+    counters = ("solves", "failures", "osqp_fallbacks", "relaxations", "scaled_steps")
+    assert [getattr(one, c) for c in counters] == [getattr(two, c) for c in counters]
+    assert one.failures >= 10  # the NaN and coincident states were rejected
+    if compiled_rows_and_solve is not None and one._primary.uses_c_api:
+        assert taken >= len(states) - 1 - one.failures
