@@ -368,6 +368,10 @@ class CbfQp:
         """A step can be one compiled call once DAQP's workspace is set up
         (:meth:`_assemble_and_solve`)."""
         self._step_out = np.zeros(STEP_OUT_SIZE)
+        self._skip_test = (0.0, 0.0) if self._zoh is None else (
+            self._zoh.period, self._zoh.projection_allowance(params.delta_min)
+            if params.projection_allowance else 0.0)
+        """(T [s], e_p [m]) of the certificate's skip test (:meth:`_certify`)."""
         self.failures = 0
         self.osqp_fallbacks = 0
         """Steps (or relaxed re-solves) the primary DAQP solver did not
@@ -483,8 +487,9 @@ class CbfQp:
         :attr:`scaled_steps`).
         """
         workspace = self._fused_workspace()
+        clear = False  # the certificate's skip test passed in the compiled step
         if workspace is not None:
-            block, h_s, solution, rejected = self._assemble_and_solve(p, workspace)
+            block, h_s, solution, rejected, clear = self._assemble_and_solve(p, workspace)
         else:
             block, h_s = self._assemble(p)
             rejected = ("non-finite state" if not np.isfinite(p).all()
@@ -507,7 +512,7 @@ class CbfQp:
         if self._polygon_family is not None:
             result.h_polygon = np.array(self._polygon_family.h[::2])
         if self._zoh is not None and solution.x is not None:
-            result.zoh_scale = self._certify(p, result)
+            result.zoh_scale = 1.0 if clear and not relaxed else self._certify(p, result)
         return result
 
     def _fused_workspace(self) -> DaqpWorkspace | None:
@@ -517,13 +522,14 @@ class CbfQp:
         return self._primary.ready_workspace() if self._fusable else None
 
     def _assemble_and_solve(self, p: np.ndarray, workspace: DaqpWorkspace
-                            ) -> tuple[np.ndarray, float, QpSolution | None, str | None]:
+                            ) -> tuple[np.ndarray, float, QpSolution | None, str | None, bool]:
         """_assemble, the state and row checks and _solve_assembled's DAQP step
         at positions p (4, 2) [m], in one compiled call (the same floats and
         the same decisions); OSQP still takes the step DAQP does not settle.
 
         Returns:
-            (block, h_s, solution or None, the rejection reason or None).
+            (block, h_s, solution or None, the rejection reason or None,
+            whether DAQP's accepted answer passed the certificate's skip test).
         """
         kernel, out = self._kernel, self._step_out
         c = kernel.constants
@@ -531,9 +537,10 @@ class CbfQp:
         first = workspace.take_first()
         compiled_rows_and_solve(p, c, kernel.rows, kernel.discs, kernel.vehicle_discs, self._A,
                                 self._lower, self._upper, self._relaxed, kernel.block,
-                                kernel.vehicle_h, first, out, *workspace.c_arguments)
+                                kernel.vehicle_h, first, out, *self._skip_test,
+                                *workspace.c_arguments)
         (h_s, lower_changed, rows_finite, nearest, stage, exitflag, iterations, violation,
-         update_flag) = out.tolist()
+         update_flag, clear) = out.tolist()
         kernel.nearest_h = nearest
         self._rows_finite = rows_finite == 1.0
         if lower_changed:
@@ -542,14 +549,15 @@ class CbfQp:
         if stage != STAGE_SOLVED:
             workspace.restore_first(first)  # nothing was handed to DAQP
             return block, h_s, None, ("non-finite state" if stage == STAGE_BAD_STATE
-                                      else "non-finite rows")
+                                      else "non-finite rows"), False
         solution = self._primary.finish_c(self._A, int(exitflag), int(iterations), violation,
                                           int(update_flag))
         if solution.x is None:
             self.osqp_fallbacks += 1
             solution = self._osqp.solve(self._A, self._lower, self._upper, True)
             self._lower_changed = False
-        return block, h_s, solution, None
+            return block, h_s, solution, None, False  # OSQP's answer: the full certificate
+        return block, h_s, solution, None, clear == 1.0
 
     def _solve_assembled(self) -> QpSolution:
         """The primary solver, then OSQP if it was DAQP and failed, on the

@@ -938,5 +938,7 @@ def test_one_call_step_is_the_two_call_step_bit_for_bit(which: str, paper_log: R
     counters = ("solves", "failures", "osqp_fallbacks", "relaxations", "scaled_steps")
     assert [getattr(one, c) for c in counters] == [getattr(two, c) for c in counters]
     assert one.failures >= 10  # the NaN and coincident states were rejected
+    if which == "sampled":  # the compiled skip test of the certificate decided something
+        assert one.scaled_steps > 0
     if compiled_rows_and_solve is not None and one._primary.uses_c_api:
         assert taken >= len(states) - 1 - one.failures
