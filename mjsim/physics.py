@@ -198,6 +198,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                                   record_ctrl=options.record_ctrl, sensing=sensors is not None,
                                   air=air is not None)
     control_period: ControlPeriod | None = None  # bound after the first set_reference
+    records: list[tuple] = []  # (time, QpResult, v_cmd, goal) per sample: PhysicsSamples.record
     rotor_ctrl = plant.rotor_ctrl_view()
     command = GuidanceInput(guide, period, d, plant.hardpoints()[:, :2], use_reference=use_reference,
                             lag=lag, anchor=anchor, tracking=tracking, integral=integral,
@@ -219,7 +220,8 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                 unstable = True
                 problems = reader.warnings()
                 # MuJoCo resets data after a bad acceleration, so name the period instead.
-                events.append(f"t={log.t[k - 1]:.3f}..{log.t[k - 1] + period:.3f} s: simulation "
+                t_last = records[-1][0]
+                events.append(f"t={t_last:.3f}..{t_last + period:.3f} s: simulation "
                               "unstable: " + ("; ".join(problems) or "non-finite state"))
                 n = k  # samples 0..k-1 were logged before the bad steps
                 break
@@ -235,10 +237,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             else:
                 measured = hard[:, :2]  # a view into the log; nothing below writes it
             result, v_cmd = command.step(measured, velocity, data.time)
-            log.goal[k] = guide.goal
-            log.t[k] = data.time
-            log.u[k], log.v_cmd[k], log.slack[k] = result.u, v_cmd, result.slack
-            log.zoh_scale[k], log.relaxed[k] = result.zoh_scale, result.relaxed
+            records.append((data.time, result, v_cmd, guide.goal))  # into log after the loop
             if use_reference:
                 log.reference[k] = command.reference
             if options.record_state:
@@ -264,6 +263,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             if air is not None:
                 log.air[k], log.drag[k] = control_period.mean_air, control_period.mean_force
     wall = time.perf_counter() - start
+    log.record(records[:n])
     fallbacks = int(log.fallback[:n].sum())
     if fallbacks > len([e for e in events if "QP" in e]):
         events.append(f"... {fallbacks} QP fallbacks in total")
