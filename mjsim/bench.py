@@ -35,7 +35,7 @@ from mjsim.physics import PhysicsOptions, Plant, run_physics
 from mjsim.runlog import atomic_write_json
 from mjsim.scenario import Scenario
 
-PHYSICS_REPEATS = 3
+PHYSICS_REPEATS = 5
 """Timed (run, replay) pairs; the machine is shared, so medians are reported."""
 
 _COMPARED_KEYS = ("physics_run_wall_s", "bare_step_wall_s", "physics_overhead_ratio",
