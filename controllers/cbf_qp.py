@@ -335,6 +335,8 @@ class CbfQp:
         for r, c, v in constants:
             self._A[r, c] = v
         self._lower = np.full(self.num_rows, -np.inf)
+        self._barrier_views = ((self._A[self._barrier_rows, :8], self._upper[self._barrier_rows])
+                               if isinstance(self._barrier_rows, slice) else None)
         self._is_equality = np.zeros(self.num_rows, dtype=bool)
         for family, rows in zip(self.families, self.family_rows):
             if family.fixed_bounds is not None:
@@ -592,12 +594,11 @@ class CbfQp:
 
     def barrier_views(self) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`barrier_rows` without the copies when the barrier families
-        are consecutive (views into the row buffers, valid until the next
-        solve; the physics loop reads them once per control period and must
-        not write them), else the copies."""
-        rows = self._barrier_rows
-        if isinstance(rows, slice):
-            return self._A[rows, :8], self._upper[rows]
+        are consecutive (views into the row buffers, made once: they show the
+        last assembled state; the physics loop reads them once per control
+        period and must not write them), else the copies."""
+        if self._barrier_views is not None:
+            return self._barrier_views
         return self.barrier_rows()
 
     def _relax(self) -> bool:
