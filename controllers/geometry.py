@@ -116,11 +116,48 @@ def signed_distances(p: np.ndarray, centers: np.ndarray) -> np.ndarray:
     Returns:
         (T, M) [m]; negative when the centre lies inside the polygon.
     """
+    centers = np.asarray(centers, dtype=float).reshape(-1, 2)
+    if _signed_distances_compiled is not None:
+        out = np.empty((p.shape[0], centers.shape[0]))
+        _signed_distances_compiled(np.ascontiguousarray(p, dtype=float), centers, out)
+        return out
     _, offset, ab, ac = _closest_on_edges(p, centers)
     boundary = np.sqrt((offset * offset).sum(-1)).min(axis=2)  # (T, M)
     cross = ab[:, None, :, 0] * ac[..., 1] - ab[:, None, :, 1] * ac[..., 0]  # (T, M, 4)
     inside = np.all(cross > 0, axis=2) | np.all(cross < 0, axis=2)
     return np.where(inside, -boundary, boundary)
+
+
+def _signed_distances_loop(p: np.ndarray, centers: np.ndarray, out: np.ndarray) -> None:
+    """:func:`signed_distances`' numpy expressions one scalar at a time, into
+    ``out`` (T, M): the same IEEE operations (each length-2 sum is one
+    addition, clip and min as numpy's, NaN propagated), so the same floats;
+    compiled by numba when installed (the metrics run it on every physics
+    step of a run)."""
+    for k in range(p.shape[0]):
+        for m in range(centers.shape[0]):
+            cx, cy = centers[m, 0], centers[m, 1]
+            boundary = 0.0
+            positive = negative = True
+            for r in range(4):
+                i, j = r, (r + 1) % 4  # EDGES
+                ax, ay = p[k, i, 0], p[k, i, 1]
+                abx, aby = p[k, j, 0] - ax, p[k, j, 1] - ay
+                acx, acy = cx - ax, cy - ay
+                t = (acx * abx + acy * aby) / (abx * abx + aby * aby)
+                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)  # noqa: FURB136 (np.clip, NaN kept)
+                ox, oy = t * abx - acx, t * aby - acy
+                d = math.sqrt(ox * ox + oy * oy)
+                if r == 0 or (not math.isnan(boundary)
+                               and (math.isnan(d) or d < boundary)):  # np.min: NaN stays
+                    boundary = d
+                cross = abx * acy - aby * acx
+                positive = positive and cross > 0.0
+                negative = negative and cross < 0.0
+            out[k, m] = -boundary if positive or negative else boundary
+
+
+_signed_distances_compiled = jit(_signed_distances_loop) if COMPILED_AVAILABLE else None
 
 
 def signed_distance_to_polygon(p: np.ndarray, centers: np.ndarray) -> np.ndarray | float:

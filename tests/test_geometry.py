@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from controllers import geometry
 from controllers.geometry import (
     EDGES,
     edge_lengths,
@@ -241,3 +242,23 @@ def test_edge_lengths_batched() -> None:
     # rtol: np.linalg.norm and the explicit sqrt may round differently by a few ulps.
     np.testing.assert_allclose(edge_lengths(p), expected, rtol=1e-15, atol=0)
     np.testing.assert_allclose(edge_lengths(rhombus(2.0, 3.0, 0.3)), 2.0, rtol=1e-15)
+
+
+@pytest.mark.skipif(geometry._signed_distances_compiled is None, reason="numba is not installed")
+def test_compiled_signed_distances_are_numpys_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """signed_distances' compiled loop against its numpy expressions on 20 000
+    random quadrilaterals (crossed ones included) and 5 centres, with
+    zero-length edges, NaN and infinite coordinates among them: equal, NaN
+    where numpy gives NaN."""
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(20000, 4, 2)) * 2.0
+    p[::97, 1] = p[::97, 0]
+    p[::101, 2, 0] = np.nan
+    p[::103, 3, 1] = np.inf
+    centers = rng.normal(size=(5, 2)) * 2.0
+    compiled = geometry.signed_distances(p, centers)
+    monkeypatch.setattr(geometry, "_signed_distances_compiled", None)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        expected = geometry.signed_distances(p, centers)
+    np.testing.assert_array_equal(compiled, expected)
+    assert np.isnan(expected).sum() > 1000 and (expected < 0).sum() > 1000
