@@ -4,8 +4,11 @@
   (CbfQp vs the same QP in cvxpy).
 * Physics: the whole physics run (no video) vs bare ``mj_step`` on the same
   compiled model for the same number of steps, replaying the run's rotor
-  commands open loop (:func:`replay_seconds`), so both visit the same states.
-  With the compiled flight law (numba) the numpy kernel is measured too
+  commands open loop (:func:`replay_seconds`), so both visit the same states:
+  PHYSICS_REPEATS (run, replay) pairs back to back, and once more with the
+  replay interleaved period by period (:func:`interleaved_seconds`,
+  ``physics_overhead_ratio_interleaved``), which the machine's load swings
+  cannot split. With the compiled flight law (numba) the numpy kernel is measured too
   (``numpy_kernel_*``), and so is the period loop in Python (one mj_step call
   per physics step, ``python_loop_*``) against the default, a period as one
   mj_step call with the law as MuJoCo's control callback
@@ -32,7 +35,7 @@ from mjsim.control_period import resolve_period_loop
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
 from mjsim.physics import PhysicsOptions, Plant, run_physics
-from mjsim.runlog import atomic_write_json
+from mjsim.runlog import RunLog, atomic_write_json
 from mjsim.scenario import Scenario
 
 PHYSICS_REPEATS = 5
@@ -40,7 +43,8 @@ PHYSICS_REPEATS = 5
 
 _COMPARED_KEYS = ("physics_run_wall_s", "bare_step_wall_s", "physics_overhead_ratio",
                   "physics_overhead_us_per_step", "real_time_factor",
-                  "bare_step_real_time_factor", "qp_failures")
+                  "bare_step_real_time_factor", "physics_overhead_ratio_interleaved",
+                  "qp_failures")
 """The physics keys reported again for the other kernel and period loop."""
 
 
@@ -64,6 +68,38 @@ def replay_seconds(scenario: Scenario, ctrl: np.ndarray) -> tuple[float, np.ndar
         ctrl_buffer[:] = row
         mujoco.mj_step(model, data)
     return time.perf_counter() - start, data.qpos.copy()
+
+
+def interleaved_seconds(scenario: Scenario, options: PhysicsOptions, ctrl: np.ndarray
+                        ) -> tuple[RunLog, float, np.ndarray]:
+    """The closed-loop run and the bare replay of its rotor commands, period by
+    period: after each control period of the run, the same period's physics
+    steps are replayed on a second plant (as :func:`replay_seconds` does),
+    timed apart (``run_physics``'s ``period_hook``). Both then run through
+    the same moments of the machine's load, which on a shared machine moves
+    the run's and the replay's wall times by tens of percent from one second
+    to the next.
+
+    Returns:
+        (the run's log, whose ``wall_time_s`` leaves the replay out; the
+        replay's seconds; the replay's final qpos).
+    """
+    plant = Plant(scenario, scenario.payload.mass)
+    model, data = plant.model, plant.data
+    ctrl_buffer = data.ctrl
+    substeps = scenario.control_substeps
+    bare = [0.0]
+
+    def replay(k: int) -> None:
+        rows = ctrl[k * substeps:(k + 1) * substeps]
+        start = time.perf_counter()
+        for row in rows:
+            ctrl_buffer[:] = row
+            mujoco.mj_step(model, data)
+        bare[0] += time.perf_counter() - start
+
+    log = run_physics(scenario, options, period_hook=replay)
+    return log, bare[0], data.qpos.copy()
 
 
 def physics_bench(scenario: Scenario, flight_kernel: str,
@@ -95,6 +131,10 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
         diffs.append(float(np.max(np.abs(final_qpos - recorded.extra["final_qpos"]))))
     ratios = [run / bare for run, bare in zip(runs, bares)]
     run_median = float(np.median(runs))
+    interleaved, interleaved_bare, final_qpos = interleaved_seconds(scenario, options, ctrl)
+    if not np.array_equal(interleaved.p, recorded.p):
+        raise RuntimeError("physics run is not deterministic: replay would not match")
+    diffs.append(float(np.max(np.abs(final_qpos - recorded.extra["final_qpos"]))))
     return {
         "flight_kernel": flight_kernel_build(flight_kernel),
         "period_loop": resolve_period_loop(period_loop, resolve_flight_kernel(flight_kernel),
@@ -109,6 +149,9 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
         "physics_overhead_ratio": float(np.median(ratios)),
         "physics_overhead_us_per_step": float(np.median(
             [(run - bare) / len(ctrl) * 1e6 for run, bare in zip(runs, bares)])),
+        "physics_overhead_ratio_interleaved": interleaved.wall_time_s / interleaved_bare,
+        "interleaved_run_wall_s": interleaved.wall_time_s,
+        "interleaved_bare_wall_s": interleaved_bare,
         "real_time_factor": float(recorded.t[-1]) / run_median,
         "bare_step_real_time_factor": float(recorded.t[-1]) / float(np.median(bares)),
         "qp_failures": int(recorded.qp_fallback.sum()),

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -143,8 +144,14 @@ def flight_gains(scenario: Scenario, compensation: str) -> FlightGains:
 
 
 def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
-                qp: CbfQp | None = None) -> RunLog:
+                qp: CbfQp | None = None, *,
+                period_hook: Callable[[int], None] | None = None) -> RunLog:
     """Fly ``scenario`` on the MuJoCo plant.
+
+    ``period_hook(k)``, when given, is called after the steps of control
+    period k, and the time it takes is left out of ``wall_time_s``
+    (``mjsim bench`` times bare MuJoCo steps there, side by side with the
+    run's periods). It must not touch this run's model or data.
 
     Returns the log sampled at the control rate; every barrier in it is
     measured on the MuJoCo state. If MuJoCo warns or the state turns
@@ -211,6 +218,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     scope = step_callback.installed() if period_loop == "callback" else contextlib.nullcontext()
     with scope:  # the control callback, when it runs, is set for the loop only
         start = time.perf_counter()
+        hooked = 0.0  # [s] spent in period_hook
         n = samples
         mujoco.mj_step1(model, data)  # the first period's first half (see mjsim.control_period)
         for k in range(samples):
@@ -262,7 +270,11 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
             control_period.run(log.step_xy[k])
             if air is not None:
                 log.air[k], log.drag[k] = control_period.mean_air, control_period.mean_force
-    wall = time.perf_counter() - start
+            if period_hook is not None:
+                hook_start = time.perf_counter()
+                period_hook(k)
+                hooked += time.perf_counter() - hook_start
+    wall = time.perf_counter() - start - hooked
     log.record(records[:n])
     fallbacks = int(log.fallback[:n].sum())
     if fallbacks > len([e for e in events if "QP" in e]):

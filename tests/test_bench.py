@@ -3,6 +3,7 @@ what it measured (an independent replay, its samples, its own medians)."""
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 from kernel_params import KERNELS
@@ -27,7 +28,31 @@ def test_physics_bench_replays_the_run_exactly_and_reports_its_samples(kernel: s
     assert len(runs) == len(bares) == PHYSICS_REPEATS
     assert result["physics_run_wall_s"] == float(np.median(runs))
     assert result["physics_overhead_ratio"] == float(np.median(np.divide(runs, bares)))
+    assert result["physics_overhead_ratio_interleaved"] == (
+        result["interleaved_run_wall_s"] / result["interleaved_bare_wall_s"])
     assert result["real_time_factor"] == pytest.approx(0.3 / result["physics_run_wall_s"])
     assert result["bare_step_real_time_factor"] == pytest.approx(0.3 / result["bare_step_wall_s"])
     assert result["qp_failures"] == 0
     assert result["physics_qp_solves"] == 31
+
+
+def test_period_hook_runs_after_each_period_and_leaves_the_run_unchanged() -> None:
+    """run_physics's period_hook is called once per control period, in order,
+    and a hook that steps another plant (as the bench's interleaved replay
+    does) changes nothing in the run's log."""
+    from mjsim.physics import PhysicsOptions, Plant, run_physics
+
+    scenario = load_scenario().with_overrides(**{"sim.duration": 0.2})
+    options = PhysicsOptions(record_state=False)
+    other = Plant(scenario, scenario.payload.mass)
+    calls = []
+
+    def hook(k: int) -> None:
+        calls.append(k)
+        mujoco.mj_step(other.model, other.data, nstep=5)
+
+    hooked, plain = run_physics(scenario, options, period_hook=hook), run_physics(scenario, options)
+    assert calls == list(range(20))
+    a, b = hooked.arrays(), plain.arrays()
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
