@@ -97,7 +97,8 @@ class Plant:
 
     def __init__(self, scenario: Scenario, payload_mass: float) -> None:
         self.params = QuadrotorParams()
-        self.model, self.ids = compile_scene(scenario, payload_mass, self.params)
+        # Without the geoms that only show: the same dynamics, a faster step.
+        self.model, self.ids = compile_scene(scenario, payload_mass, self.params, visual=False)
         self.data = mujoco.MjData(self.model)
         ids: SceneIds = self.ids
         self.actuator_index = ids.actuators.ravel()

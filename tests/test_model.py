@@ -654,3 +654,44 @@ def test_chase_camera_is_finite_when_the_target_is_the_start_centroid(paper: Sce
     assert forward[0] > 0.5 and abs(forward[1]) < 1e-9 and forward[2] < 0
     assert abs(axes[2, 0]) < 1e-9
     np.testing.assert_allclose(model.cam_pos[cam][:2], [2.0 - 5.0, 4.0], atol=1e-9)
+
+
+def test_simulation_scene_without_visual_geoms_has_the_same_dynamics() -> None:
+    """compile_scene(visual=False), the physics plant's model, drops only the
+    geoms that neither collide nor weigh anything: the same bodies, masses and
+    inertias, the same collision geoms in the same order, and, replaying the
+    rotor commands of eq. (19) as printed on the box-wedge scenario (a boom
+    grazes the wedge: contacts on many steps), the same state at every step
+    as the full scene, bit for bit."""
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    scenario = load_scenario(Path(__file__).parent / "data" / "box_gap_wedge.toml")
+    full, full_ids = compile_scene(scenario)
+    lean, lean_ids = compile_scene(scenario, visual=False)
+    visual = (full.geom_contype == 0) & (full.geom_conaffinity == 0)
+    assert lean.ngeom == full.ngeom - visual.sum() and visual.sum() > 100
+    for name in ("body_mass", "body_inertia", "body_ipos", "body_iquat", "body_pos",
+                 "dof_damping", "dof_armature", "jnt_qposadr", "actuator_gear", "eq_data"):
+        np.testing.assert_array_equal(getattr(lean, name), getattr(full, name), err_msg=name)
+    for name in ("geom_type", "geom_size", "geom_pos", "geom_quat", "geom_bodyid",
+                 "geom_contype", "geom_conaffinity", "geom_friction", "geom_margin"):
+        np.testing.assert_array_equal(getattr(lean, name), getattr(full, name)[~visual],
+                                      err_msg=name)
+    np.testing.assert_array_equal(lean_ids.hardpoint_sites, full_ids.hardpoint_sites)
+
+    log = run_physics(scenario, PhysicsOptions(duration=8.0, with_safety=False,
+                                               record_state=False, record_ctrl=True))
+    datas = [mujoco.MjData(model) for model in (full, lean)]
+    for model, data in zip((full, lean), datas):
+        data.act[:] = 0.0
+        mujoco.mj_forward(model, data)
+    touching = 0
+    for row in log.extra["ctrl"]:
+        for model, data in zip((full, lean), datas):
+            data.ctrl[:] = row
+            mujoco.mj_step(model, data)
+        np.testing.assert_array_equal(datas[1].qpos, datas[0].qpos)
+        np.testing.assert_array_equal(datas[1].qvel, datas[0].qvel)
+        assert datas[1].ncon == datas[0].ncon
+        touching += datas[0].ncon > 0
+    assert touching > 50
