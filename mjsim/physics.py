@@ -42,7 +42,7 @@ from mjsim.guidance import escape_extra, escape_params, guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
 from mjsim.physics_log import PhysicsSamples
 from mjsim.runlog import RunLog
-from mjsim.sample_reader import SampleReader
+from mjsim.sample_reader import SampleReader, site_velocities
 from mjsim.scenario import Scenario
 
 
@@ -129,11 +129,8 @@ class Plant:
         after mj_step1 or mj_forward; mj_step leaves those of the state
         before its integration)."""
         out = np.empty((4, 3)) if out is None else out
-        buffer, model, data = self._velocity_buffer, self.model, self.data
-        for k, site in enumerate(self._hardpoint_site_ids):
-            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, site, buffer, 0)
-            out[k] = buffer[3:]
-        return out
+        return site_velocities(self.model, self.data, self._hardpoint_site_ids, out,
+                               self._velocity_buffer)
 
 
 def flight_gains(scenario: Scenario, compensation: str) -> FlightGains:

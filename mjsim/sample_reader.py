@@ -70,6 +70,17 @@ def _read(site_xpos: np.ndarray, cvel: np.ndarray, subtree_com: np.ndarray,
 _read_compiled = jit(_read) if COMPILED_AVAILABLE else None
 
 
+def site_velocities(model: mujoco.MjModel, data: mujoco.MjData, sites: list[int],
+                    out: np.ndarray, buffer: np.ndarray) -> np.ndarray:
+    """World linear velocity of each site of ``sites`` into ``out`` (P, 3)
+    [m/s] by MuJoCo's own ``mj_objectVelocity`` (``buffer``: (6,) scratch);
+    returns ``out``. The reference the compiled read is held to."""
+    for k, site in enumerate(sites):
+        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, site, buffer, 0)
+        out[k] = buffer[3:]
+    return out
+
+
 class SampleReader:
     """The hardpoints' state and the plant's soundness, for one mjData.
 
@@ -103,10 +114,7 @@ class SampleReader:
             return _read_compiled(data.site_xpos, data.cvel, data.subtree_com, self.sites,
                                   self.bodies, self.roots, self._warning_counts, self._watched,
                                   data.qpos, position, velocity)
-        model, buffer = self.model, self._buffer
-        for k, site in enumerate(self._site_list):
-            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, site, buffer, 0)
-            velocity[k] = buffer[3:]
+        site_velocities(self.model, data, self._site_list, velocity, self._buffer)
         position[:] = data.site_xpos[self.sites]
         return not self.warnings() and bool(np.isfinite(data.qpos).all())
 
