@@ -73,10 +73,10 @@ from controllers.cbf_rows import (
     VehiclePolygonRows,
 )
 from controllers.convex import ConvexObstacle
-from controllers.daqp_c import DaqpWorkspace
+from controllers.daqp_c import EXIT_OPTIMAL, DaqpWorkspace
 from controllers.qp_solvers import (
-    DAQP_STATUS,  # noqa: F401  (re-exported)
-    FEASIBILITY_TOL,  # noqa: F401  (re-exported)
+    DAQP_STATUS,  # also re-exported
+    FEASIBILITY_TOL,  # also re-exported
     OSQP_SETTINGS,  # noqa: F401  (re-exported: mjsim.bench_qp's docs)
     SOLVERS,
     DaqpSolver,
@@ -87,7 +87,9 @@ from controllers.qp_step_compiled import (
     STAGE_BAD_STATE,
     STAGE_SOLVED,
     STEP_OUT_SIZE,
-    compiled_rows_and_solve,
+    StepOut,
+    compiled_qp_step,
+    step_context,
 )
 from controllers.rows_compiled import NUM_CONSTANTS, compiled_fill_ring_rows
 from controllers.sampled_data import PROJECTION_SAFETY_FACTOR, ZohBounds, safe_input_scale
@@ -193,9 +195,9 @@ class QpResult:
         iterations: Iterations of the solver that produced ``u`` (DAQP
             working-set changes, or OSQP's ADMM iterations), summed over
             the relaxed re-solve.
-        lambda_weights: lambda*_m, (M, 4); lambda_points: (M, 2) [m].
-        h_obstacle: h_lambda*_m = |p_lambda*,o| - R_o, (M,) [m], with the
-            radii the QP used.
+        block: per disc obstacle m, [lambda*_m weights (4), p_lambda*_m (2)
+            [m], h_m [m]], (M, 7); read as :attr:`lambda_weights`,
+            :attr:`lambda_points` and :attr:`h_obstacle`.
         h_shape: h_s of eq. (6) [m^2].
         h_polygon: h per convex obstacle, (P,) [m], with the inflation the
             QP used (:class:`~controllers.cbf_rows.PolygonObstacleRows`).
@@ -215,14 +217,32 @@ class QpResult:
     status: str
     fallback: bool
     iterations: int
-    lambda_weights: np.ndarray
-    lambda_points: np.ndarray
-    h_obstacle: np.ndarray
+    block: np.ndarray
     h_shape: float
     zoh_scale: float = 1.0
     relaxed: bool = False
     h_polygon: np.ndarray = field(default_factory=lambda: np.zeros(0))
     y: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def lambda_weights(self) -> np.ndarray:
+        """lambda*_m of eq. (9), (M, 4)."""
+        return self.block[:, :4]
+
+    @property
+    def lambda_points(self) -> np.ndarray:
+        """p_lambda*_m, (M, 2) [m]."""
+        return self.block[:, 4:6]
+
+    @property
+    def h_obstacle(self) -> np.ndarray:
+        """h_lambda*_m = |p_lambda*,o| - R_o, (M,) [m], with the radii the QP used."""
+        return self.block[:, 6]
+
+
+_NO_POLYGONS = np.zeros(0)
+_NO_POLYGONS.flags.writeable = False
+"""QpResult.h_polygon of a QP without convex obstacles (shared: it has no entries)."""
 
 
 @dataclass
@@ -364,16 +384,19 @@ class CbfQp:
                                 use_public_api=use_public_api)
         self._primary = (DaqpSolver(self._p_diag, self._is_equality) if solver == "daqp"
                          else self._osqp)
-        self._fusable = (compiled_rows_and_solve is not None and self._kernel is not None
+        self._fusable = (compiled_qp_step is not None and self._kernel is not None
                          and not self._kernel.python_families
                          and isinstance(self._primary, DaqpSolver))
         """A step can be one compiled call once DAQP's workspace is set up
         (:meth:`_assemble_and_solve`)."""
-        self._step_out = np.zeros(STEP_OUT_SIZE)
-        self._skip_test = (0.0, 0.0) if self._zoh is None else (
+        self._step_out = StepOut(self.num_rows, params.num_obstacles)
+        self._skip_test = np.array((0.0, 0.0) if self._zoh is None else (
             self._zoh.period, self._zoh.projection_allowance(params.delta_min)
-            if params.projection_allowance else 0.0)
+            if params.projection_allowance else 0.0))
         """(T [s], e_p [m]) of the certificate's skip test (:meth:`_certify`)."""
+        self._step_context = self._kernel.step_context(self._skip_test) if self._fusable \
+            else None
+        """The fused step's buffers by address (:func:`~controllers.qp_step_compiled.step_context`)."""
         self.failures = 0
         self.osqp_fallbacks = 0
         """Steps (or relaxed re-solves) the primary DAQP solver did not
@@ -491,7 +514,11 @@ class CbfQp:
         workspace = self._fused_workspace()
         clear = False  # the certificate's skip test passed in the compiled step
         if workspace is not None:
-            block, h_s, solution, rejected, clear = self._assemble_and_solve(p, workspace)
+            step = self._assemble_and_solve(p, workspace)
+            if step.__class__ is QpResult:  # DAQP's answer, accepted as it is
+                self.solves += 1
+                return step
+            block, h_s, solution, rejected, clear = step
         else:
             block, h_s = self._assemble(p)
             rejected = ("non-finite state" if not np.isfinite(p).all()
@@ -524,36 +551,45 @@ class CbfQp:
         return self._primary.ready_workspace() if self._fusable else None
 
     def _assemble_and_solve(self, p: np.ndarray, workspace: DaqpWorkspace
-                            ) -> tuple[np.ndarray, float, QpSolution | None, str | None, bool]:
+                            ) -> QpResult | tuple[np.ndarray, float, QpSolution | None,
+                                                  str | None, bool]:
         """_assemble, the state and row checks and _solve_assembled's DAQP step
         at positions p (4, 2) [m], in one compiled call (the same floats and
         the same decisions); OSQP still takes the step DAQP does not settle.
 
         Returns:
-            (block, h_s, solution or None, the rejection reason or None,
-            whether DAQP's accepted answer passed the certificate's skip test).
+            the step's QpResult when DAQP's answer is accepted and needs no
+            certificate (no sampled-data bounds, or its skip test passed): what
+            :meth:`solve` would build from it; else the rest of the step's
+            inputs, (block, h_s, solution or None, the rejection reason or
+            None, whether DAQP's accepted answer passed the skip test).
         """
-        kernel, out = self._kernel, self._step_out
+        kernel, layout_out = self._kernel, self._step_out
         c = kernel.constants
         c[layout.TARGET_X], c[layout.TARGET_Y] = kernel.clf.target
         first = workspace.take_first()
-        compiled_rows_and_solve(p, c, kernel.rows, kernel.discs, kernel.vehicle_discs, self._A,
-                                self._lower, self._upper, self._relaxed, kernel.block,
-                                kernel.vehicle_h, first, out, *self._skip_test,
-                                *workspace.c_arguments)
+        out = np.empty(layout_out.size)  # the result's arrays are views of it
+        compiled_qp_step(p, self._step_context, workspace.step_context, first, out)
         (h_s, lower_changed, rows_finite, nearest, stage, exitflag, iterations, violation,
-         update_flag, clear) = out.tolist()
+         update_flag, clear) = out[:STEP_OUT_SIZE].tolist()
         kernel.nearest_h = nearest
         self._rows_finite = rows_finite == 1.0
         if lower_changed:
             self._lower_changed = True
-        block = kernel.block.copy()
+        block = out[layout_out.block].reshape(-1, 7)
+        if (exitflag == EXIT_OPTIMAL and stage == STAGE_SOLVED and update_flag == 0.0
+                and violation <= FEASIBILITY_TOL and (clear == 1.0 or self._zoh is None)):
+            # finish_c's accepted answer, and solve's QpResult of it (no relaxation,
+            # no polygon rows on this path, zoh_scale 1).
+            return QpResult(out[layout_out.u].reshape(4, 2), out[layout_out.slack], DAQP_STATUS,
+                            False, int(iterations), block, h_s, h_polygon=_NO_POLYGONS,
+                            y=out[layout_out.y])
         if stage != STAGE_SOLVED:
             workspace.restore_first(first)  # nothing was handed to DAQP
             return block, h_s, None, ("non-finite state" if stage == STAGE_BAD_STATE
                                       else "non-finite rows"), False
         solution = self._primary.finish_c(self._A, int(exitflag), int(iterations), violation,
-                                          int(update_flag))
+                                          int(update_flag), out[layout_out.x], out[layout_out.y])
         if solution.x is None:
             self.osqp_fallbacks += 1
             solution = self._osqp.solve(self._A, self._lower, self._upper, True)
@@ -654,9 +690,7 @@ class CbfQp:
             y = np.full(solution.y.shape, np.nan)
         else:
             u, slack, y = x[:8].reshape(4, 2), x[8:10], solution.y
-        return QpResult(u=u, slack=slack, status=status, fallback=x is None,
-                        iterations=iterations, lambda_weights=block[:, :4],
-                        lambda_points=block[:, 4:6], h_obstacle=block[:, 6], h_shape=h_s, y=y)
+        return QpResult(u, slack, status, x is None, iterations, block, h_s, y=y)
 
 
 class _RingRowsKernel:
@@ -720,6 +754,13 @@ class _RingRowsKernel:
                 rows += range(block.start, block.stop)
         self.python_families_flat = np.array(flat, dtype=int)
         self.python_families_rows = np.array(rows, dtype=int)
+
+    def step_context(self, skip: np.ndarray) -> np.ndarray:
+        """The fused step's context of these buffers and the QP's (they live
+        as long as the QP), with the skip test's (T, e_p) ``skip``."""
+        qp = self._qp
+        return step_context(self.constants, self.rows, self.discs, self.vehicle_discs, qp._A,
+                            qp._lower, qp._upper, qp._relaxed, self.block, self.vehicle_h, skip)
 
     def fill(self, p: np.ndarray) -> tuple[np.ndarray, float]:
         """CbfQp._assemble at positions p (4, 2) [m]: (block (M, 7), h_s)."""

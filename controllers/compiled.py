@@ -28,3 +28,33 @@ F = TypeVar("F", bound=Callable)
 def jit(function: F) -> F:
     """``function`` compiled by numba (machine code cached under __pycache__)."""
     return numba.njit(cache=True, error_model="numpy")(function)
+
+
+if COMPILED_AVAILABLE:
+    from numba import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    def _pointer_intrinsic(dtype):
+        """An intrinsic turning an integer address into a ``dtype*`` (for
+        ``numba.carray``): compiled code that takes its arrays by address,
+        from an int64 context array, makes one argument of many (numba's
+        dispatch costs ~0.2 us per argument)."""
+
+        @_intrinsic
+        def pointer_at(typingctx, address):
+            if not isinstance(address, _types.Integer):
+                return None
+
+            def codegen(context, builder, signature, args):
+                return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
+
+            return _types.CPointer(dtype)(address), codegen
+
+        return pointer_at
+
+    float64_at = _pointer_intrinsic(_types.float64)
+    """``float64_at(address)``: a ``double*`` in compiled code."""
+    int64_at = _pointer_intrinsic(_types.int64)
+    int32_at = _pointer_intrinsic(_types.int32)
+else:
+    float64_at = int64_at = int32_at = None

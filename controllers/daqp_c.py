@@ -87,6 +87,17 @@ class Result(ctypes.Structure):
 
 _RESULT_EXITFLAG = Result.exitflag.offset // 4
 _RESULT_ITER = Result.iter.offset // 4
+_RESULT_INTS = ctypes.sizeof(Result) // 4
+"""The DAQPResult struct read as int32 (its size in them)."""
+
+# Entries of DaqpWorkspace.step_context (int64): a compiled step's view of the
+# workspace, by address (:func:`update_and_solve_at`).
+W_UPDATE_AT, W_SOLVE_AT = 0, 1  # daqp_update_ldp, daqp_solve
+W_WORK, W_PROBLEM, W_RESULT = 2, 3, 4  # DAQPWorkspace, DAQPProblem, DAQPResult (int32 words)
+W_A, W_LOWER, W_UPPER = 5, 6, 7  # DAQP's copy of the rows: (m, n), (m,), (m,) float64
+W_X, W_LAM = 8, 9  # its answer (n,) and multipliers (m,) float64
+W_N, W_M = 10, 11
+STEP_CONTEXT_SIZE = 12
 """Indices of DAQPResult's exitflag and iter in its memory read as int32."""
 
 
@@ -219,8 +230,26 @@ if COMPILED_AVAILABLE:
     row_violation = jit(row_violation)
     compiled_update_and_solve = jit(update_and_solve)
     """:func:`update_and_solve` compiled (same signature)."""
+
+    from numba import carray as _carray
+
+    from controllers.compiled import float64_at, int32_at
+
+    @jit
+    def update_and_solve_at(context: np.ndarray, A: np.ndarray, lower: np.ndarray,
+                            upper: np.ndarray, first: bool) -> tuple[int, int, float, int]:
+        """:func:`update_and_solve` on the workspace ``context``
+        (``DaqpWorkspace.step_context``): the same step, the workspace by
+        address. Compiled code only."""
+        n, m = context[W_N], context[W_M]
+        return compiled_update_and_solve(
+            context[W_UPDATE_AT], context[W_SOLVE_AT], context[W_WORK], context[W_PROBLEM],
+            context[W_RESULT], _carray(int32_at(context[W_RESULT]), _RESULT_INTS), A, lower,
+            upper, _carray(float64_at(context[W_A]), (m, n)),
+            _carray(float64_at(context[W_LOWER]), m), _carray(float64_at(context[W_UPPER]), m),
+            _carray(float64_at(context[W_X]), n), first)
 else:
-    compiled_update_and_solve = None
+    compiled_update_and_solve = update_and_solve_at = None
 
 
 def workspace_available() -> bool:
@@ -259,7 +288,7 @@ class DaqpWorkspace:
         self._work = None
         self._problem = self._result = None
         self._first = True
-        self.c_arguments: tuple = ()
+        self.step_context = np.zeros(0, dtype=np.int64)
 
     @property
     def is_set_up(self) -> bool:
@@ -300,11 +329,18 @@ class DaqpWorkspace:
         self._problem_address = ctypes.addressof(problem)
         self._result_address = self._result_ints.ctypes.data
         self._first = True
-        self.c_arguments = (_UPDATE_AT, _SOLVE_AT, self._work_address, self._problem_address,
-                            self._result_address, self._result_ints, self.A, self.lower,
-                            self.upper, self.x)
-        """The workspace's arguments of a compiled step, in
-        :func:`controllers.qp_step_compiled.rows_and_solve`'s order."""
+        context = np.zeros(STEP_CONTEXT_SIZE, dtype=np.int64)
+        context[[W_UPDATE_AT, W_SOLVE_AT, W_WORK, W_PROBLEM, W_RESULT]] = (
+            _UPDATE_AT, _SOLVE_AT, self._work_address, self._problem_address,
+            self._result_address)
+        for entry, array in ((W_A, self.A), (W_LOWER, self.lower), (W_UPPER, self.upper),
+                             (W_X, self.x), (W_LAM, self.lam)):
+            context[entry] = array.ctypes.data  # C-contiguous float64, made here
+        context[W_N], context[W_M] = self.n, self.m
+        self.step_context = context
+        """The workspace by address (the W_* entries), for a compiled step
+        (:func:`update_and_solve_at`); valid until :meth:`release`, and the
+        arrays it points to live as long as this workspace."""
         return flag
 
     def _check_layout(self, words: np.ndarray, problem: Problem) -> None:
@@ -357,7 +393,7 @@ class DaqpWorkspace:
             _C["free_daqp_workspace"](address)
             _C["free_daqp_ldp"](address)
         self._work = self._problem = self._result = None
-        self.c_arguments = ()
+        self.step_context = np.zeros(0, dtype=np.int64)
 
     def __del__(self) -> None:
         if _C is not None:

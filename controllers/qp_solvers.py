@@ -188,17 +188,20 @@ class DaqpSolver:
             else None
 
     def finish_c(self, A: np.ndarray, exitflag: int, iterations: int, worst: float,
-                 update_flag: int) -> QpSolution:
+                 update_flag: int, x: np.ndarray | None = None,
+                 y: np.ndarray | None = None) -> QpSolution:
         """The QpSolution of a C-API step that returned (exitflag, iterations,
-        violation, update_flag) (``DaqpWorkspace.solve``) on rows A."""
+        violation, update_flag) (``DaqpWorkspace.solve``) on rows A; its x
+        and y are copies of the workspace's answer, or ``x`` and ``y`` when
+        the step has already copied it."""
         workspace = self._workspace
         if update_flag < 0:
             workspace.release()  # set up afresh next time
             return self._failed(A, "update rejected (daqp)")
-        status = DAQP_EXIT_NAMES.get(exitflag, f"exit flag {exitflag} (daqp)")
+        status = DAQP_EXIT_NAMES.get(exitflag) or f"exit flag {exitflag} (daqp)"
         ok = exitflag == EXIT_OPTIMAL and worst <= FEASIBILITY_TOL
-        y = workspace.lam.copy()
-        x = workspace.x.copy() if ok else None
+        y = workspace.lam.copy() if y is None else y
+        x = (workspace.x.copy() if x is None else x) if ok else None
         if exitflag < 0:
             workspace.release()  # as below: a failed solve leaves the working set unknown
         return QpSolution(x, y, status, iterations)
@@ -223,7 +226,7 @@ class DaqpSolver:
             return self._failed(A, "update rejected (daqp)")
         x, _, exitflag, info = model.solve()
         y = np.array(info["lam"], dtype=float)
-        status = DAQP_EXIT_NAMES.get(exitflag, f"exit flag {exitflag} (daqp)")
+        status = DAQP_EXIT_NAMES.get(exitflag) or f"exit flag {exitflag} (daqp)"
         ok = exitflag == 1 and _accepted(A, lower, upper, x)
         if exitflag < 0:
             # A failed solve leaves DAQP's working set in an unknown state;

@@ -238,24 +238,9 @@ if CALLBACK_AVAILABLE:
     from numba import types
     from numba.extending import intrinsic
 
-    def _pointer_intrinsic(dtype: types.Type):
-        """An intrinsic turning an integer address into a ``dtype*`` (for numba.carray)."""
-
-        @intrinsic
-        def pointer_at(typingctx, address):
-            if not isinstance(address, types.Integer):
-                return None
-
-            def codegen(context, builder, signature, args):
-                return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
-
-            return types.CPointer(dtype)(address), codegen
-
-        return pointer_at
-
-    _float64_at = _pointer_intrinsic(types.float64)
-    _int64_at = _pointer_intrinsic(types.int64)
-    _int32_at = _pointer_intrinsic(types.int32)
+    from controllers.compiled import float64_at as _float64_at
+    from controllers.compiled import int32_at as _int32_at
+    from controllers.compiled import int64_at as _int64_at
 
     @intrinsic
     def _address_of(typingctx, pointer):

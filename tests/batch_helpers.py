@@ -15,11 +15,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 def snapshot(tmp_path: Path) -> Path:
     """A frozen copy of the code, so two batch processes see the same source hash
-    while the working tree may change."""
+    while the working tree may change. The copy keeps the files' times and
+    numba's caches (``__pycache__/*.nbi``, ``*.nbc``): numba checks a cache
+    against its source file's time and size, so a worker process loads the
+    kernels this checkout has compiled instead of compiling them again
+    (about 10 s per process)."""
     root = tmp_path / "src"
     for name in ("mjsim", "controllers", "models"):
-        shutil.copytree(REPO / name, root / name,
-                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("*.pyc"))
     return root
 
 

@@ -16,12 +16,19 @@ import numpy as np
 import osqp
 import pytest
 
+from controllers import cbf_qp as cbf_qp_module
 from controllers.cbf_qp import DAQP_STATUS, EDGE_RHS_FLUSH, CbfQp, QpParams
 from controllers.daqp_c import row_violation
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
 from controllers.osqp_session import OsqpSession, OsqpSolution
 from controllers.qp_solvers import DaqpSolver, QpSolution
-from controllers.qp_step_compiled import compiled_rows_and_solve
+from controllers.qp_step_compiled import (
+    OUT_EXITFLAG,
+    OUT_STAGE,
+    OUT_VIOLATION,
+    STAGE_SOLVED,
+    compiled_qp_step,
+)
 from mjsim.guidance import qp_params
 from mjsim.kinematic import run_kinematic
 from mjsim.runlog import RunLog
@@ -496,11 +503,30 @@ def daqp_failure(self, A, lower, upper, lower_changed=True) -> QpSolution:
     return QpSolution(None, np.full(A.shape[0], np.nan), "cycling (daqp)", 3)
 
 
+def on_the_compiled_step(mp: pytest.MonkeyPatch, change) -> None:
+    """Run ``change(qp, out)`` after each real compiled step of CbfQp's one-call
+    path, on what the step wrote (:class:`controllers.qp_step_compiled.StepOut`),
+    as if DAQP had answered so."""
+    real_step = cbf_qp_module.compiled_qp_step
+    if real_step is None:
+        return
+
+    def step(p, context, daqp, first, out):
+        real_step(p, context, daqp, first, out)
+        if out[OUT_STAGE] == STAGE_SOLVED:
+            change(out)
+    mp.setattr(cbf_qp_module, "compiled_qp_step", step)
+
+
 def fail_daqp(mp: pytest.MonkeyPatch) -> None:
     """DAQP fails every step, on both of CbfQp's paths: the two calls
-    (DaqpSolver.solve) and the one compiled call (whose answer DaqpSolver.finish_c reads)."""
+    (DaqpSolver.solve) and the one compiled call, whose step then reports
+    DAQP's exit flag -2 (cycling)."""
     mp.setattr(DaqpSolver, "solve", daqp_failure)
-    mp.setattr(DaqpSolver, "finish_c", lambda self, A, *_: daqp_failure(self, A, None, None))
+
+    def cycling(out: np.ndarray) -> None:
+        out[OUT_EXITFLAG] = -2
+    on_the_compiled_step(mp, cycling)
 
 
 def qp_on_path(params: QpParams, fused: bool) -> CbfQp:
@@ -604,12 +630,18 @@ def test_garbage_solved_iterate_is_never_accepted_unchecked(monkeypatch: pytest.
         if not qp._primary.uses_c_api:
             pytest.skip("the installed DAQP is not one whose C structs controllers.daqp_c knows")
         real_finish = DaqpSolver.finish_c
+        garbage = np.r_[np.full(8, 5.0), -1.0, -1.0]
 
-        def garbage_finish(self, A, exitflag, iterations, worst, update_flag):
-            self._workspace.x[:] = np.r_[np.full(8, 5.0), -1.0, -1.0]
+        def garbage_finish(self, A, exitflag, iterations, worst, update_flag, x=None, y=None):
+            self._workspace.x[:] = garbage
             worst = row_violation(A, qp._lower, qp._upper, self._workspace.x)
             return real_finish(self, A, exitflag, iterations, worst, update_flag)
         monkeypatch.setattr(DaqpSolver, "finish_c", garbage_finish)
+
+        def garbage_step(out: np.ndarray) -> None:  # what the compiled step copies out
+            out[qp._step_out.x] = garbage
+            out[OUT_VIOLATION] = row_violation(qp._A, qp._lower, qp._upper, garbage)
+        on_the_compiled_step(monkeypatch, garbage_step)
     else:
         qp = CbfQp(params, solver=solver)
         if solver == "daqp":
@@ -940,5 +972,5 @@ def test_one_call_step_is_the_two_call_step_bit_for_bit(which: str, paper_log: R
     assert one.failures >= 10  # the NaN and coincident states were rejected
     if which == "sampled":  # the compiled skip test of the certificate decided something
         assert one.scaled_steps > 0
-    if compiled_rows_and_solve is not None and one._primary.uses_c_api:
+    if compiled_qp_step is not None and one._primary.uses_c_api:
         assert taken >= len(states) - 1 - one.failures

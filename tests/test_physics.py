@@ -370,10 +370,8 @@ def test_qp_fallback_in_the_measured_loop_sends_hover_and_holds_the_integral(
         result = real_solve(self, p)
         if 151 <= calls["n"] <= 155:  # samples 150..154
             result = QpResult(u=np.zeros((4, 2)), slack=np.zeros(2), status="injected",
-                              fallback=True, iterations=0,
-                              lambda_weights=result.lambda_weights,
-                              lambda_points=result.lambda_points,
-                              h_obstacle=result.h_obstacle, h_shape=result.h_shape)
+                              fallback=True, iterations=0, block=result.block,
+                              h_shape=result.h_shape)
         return result
 
     monkeypatch.setattr(CbfQp, "solve", failing_at_150_to_154)
