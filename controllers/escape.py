@@ -83,6 +83,18 @@ from scipy.optimize import nnls
 from controllers.cbf_qp import CbfQp, QpResult
 from controllers.cbf_rows import ClfTargetRows
 from controllers.convex import ConvexObstacle, disc, point_distances
+from controllers.pursuit import (
+    NO_ROUTE,
+    S_CENTROID_X,
+    S_CENTROID_Y,
+    S_FLOWN_X,
+    S_FLOWN_Y,
+    S_SEGMENT,
+    compiled_pursue,
+    new_state,
+    pursue,
+    route_arrays,
+)
 from controllers.route import (
     ClearanceGrid,
     Route,
@@ -245,12 +257,12 @@ class EscapeGuidance:
         self._remaining: deque[float] = deque(maxlen=self._window + 1)
         self._held_steps = 0  # consecutive steps with the CLF row held
         self._walls: list[ConvexObstacle] = []
-        self._route: list[tuple[float, float]] | None = None  # the polyline being followed
-        self._lengths: list[float] = []  # its segment lengths [m]
-        self._tail: list[float] = []  # route length after each segment [m]
-        self._segment = 0
         self._target_xy = (float(self.target[0]), float(self.target[1]))
-        self._lookahead = settings.lookahead
+        self._pursuit = new_state(self._target_xy, settings.lookahead, settings.resolution)
+        """The step's centroid, flown point and carrot (:mod:`controllers.pursuit`)."""
+        self._route = NO_ROUTE
+        """The route being followed: (points (K, 2), segment lengths, lengths after) [m]."""
+        self._pursue = compiled_pursue or pursue
         self._stall_progress = settings.stall_speed * self._window * period
         self._short_of = qp_params.standoff_radius
         """Stalls are looked for only farther than this from the target (as
@@ -392,11 +404,8 @@ class EscapeGuidance:
 
     def _follow(self, points: np.ndarray) -> None:
         """Make the polyline ``points`` (K, 2) [m] the route the carrot runs on."""
-        self._route = [(float(x), float(y)) for x, y in points]
-        self._lengths = [math.hypot(b[0] - a[0], b[1] - a[1])
-                         for a, b in zip(self._route, self._route[1:])]
-        self._tail = [sum(self._lengths[k + 1:]) for k in range(len(self._lengths))]
-        self._segment = 0
+        self._route = route_arrays(points)
+        self._pursuit[S_SEGMENT] = 0
 
     def _start(self, centroid: np.ndarray) -> None:
         self._started = True
@@ -407,58 +416,24 @@ class EscapeGuidance:
             self.state.unreachable = True
             self.state.gave_up_time = 0.0
 
-    # ------------------------------------------------------------ the carrot
-
-    def _carrot(self, cx: float, cy: float) -> tuple[float, float, float]:
-        """The CLF target (x, y) [m] and the remaining route length [m] from
-        the centroid (cx, cy): the centroid is projected on the route (never
-        behind the segment it was last projected on) and the target is the
-        point ``lookahead`` further along (the route's end when nearer)."""
-        route = self._route
-        tx, ty = self._target_xy
-        if route is None:
-            return tx, ty, math.hypot(tx - cx, ty - cy)
-        best_d, best_k, best_s = math.inf, self._segment, 0.0
-        for k in range(self._segment, len(route) - 1):
-            (ax, ay), (bx, by) = route[k], route[k + 1]
-            ex, ey = bx - ax, by - ay
-            s = min(max(((cx - ax) * ex + (cy - ay) * ey) / max(ex * ex + ey * ey, 1e-18), 0.0),
-                    1.0)
-            dist = math.hypot(ax + s * ex - cx, ay + s * ey - cy)
-            if dist < best_d - 1e-12:
-                best_d, best_k, best_s = dist, k, s
-        k, s = best_k, best_s
-        self._segment = k
-        lengths, tail = self._lengths, self._tail  # per segment; length after segment k
-        remaining = (1.0 - s) * lengths[k] + tail[k] + best_d
-        ahead = self._lookahead + s * lengths[k]  # measured from route[k]
-        while k < len(route) - 1:
-            if ahead <= lengths[k]:
-                f = ahead / lengths[k]
-                (ax, ay), (bx, by) = route[k], route[k + 1]
-                return ax + f * (bx - ax), ay + f * (by - ay), remaining
-            ahead -= lengths[k]
-            k += 1
-        return route[-1][0], route[-1][1], remaining  # the target, or the back-out point
-
     # ------------------------------------------------------------ the step
 
     def solve(self, p: np.ndarray, time: float) -> QpResult:
         """One control step at positions p (4, 2) [m] and time [s]."""
-        (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.tolist()
-        cx, cy = 0.25 * (x1 + x2 + x3 + x4), 0.25 * (y1 + y2 + y3 + y4)
+        state = self._pursuit
+        if self._pursue(p, state, *self._route):  # a new point of the flown path
+            self._flown.append((float(state[S_FLOWN_X]), float(state[S_FLOWN_Y])))
         if not self._started:
-            self._start(np.array([cx, cy]))
-        flown = self._flown
-        if not flown or math.hypot(cx - flown[-1][0], cy - flown[-1][1]) >= self._settings.resolution:
-            flown.append((cx, cy))
-        gx, gy, remaining = self._carrot(cx, cy)
-        if self._onward is not None and (remaining <= 2.0 * self._settings.resolution
-                                         or self._out_of_gap(p, self._gap, self._onward[0])):
-            self._follow(self._onward)  # backed out: on along the route from here
-            self._onward = None
-            self._remaining.clear()  # the remaining length jumps up: not a stall
-            gx, gy, remaining = self._carrot(cx, cy)
+            self._start(state[[S_CENTROID_X, S_CENTROID_Y]])
+        if self._onward is not None:
+            gx, gy, remaining, cx, cy = state[:5].tolist()
+            if (remaining <= 2.0 * self._settings.resolution
+                    or self._out_of_gap(p, self._gap, self._onward[0])):
+                self._follow(self._onward)  # backed out: on along the route from here
+                self._onward = None
+                self._remaining.clear()  # the remaining length jumps up: not a stall
+                self._pursue(p, state, *self._route)  # c is the flown point: nothing added
+        gx, gy, remaining, cx, cy = state[:5].tolist()
         self.goal = (gx, gy)
         self._clf.target = self.goal
         result = self.qp.solve(p)

@@ -31,11 +31,23 @@ from typing import Protocol
 import numpy as np
 
 from controllers.cbf_qp import QpResult
+from controllers.compiled import COMPILED_AVAILABLE, jit
 from controllers.geometry import project_edges
 from controllers.velocity_integral import VelocityIntegral
 
 FEEDFORWARD_WINDOW = 5
 """Control periods over which the reference velocity is averaged (50 ms at 100 Hz)."""
+
+
+def _lagged(measured: np.ndarray, velocity: np.ndarray, lag: float, out: np.ndarray) -> None:
+    """out = measured + lag * velocity[:, :2], (N, 2) [m], as numpy computes it
+    (the product, then the sum; one call instead of three in the physics loop)."""
+    for i in range(out.shape[0]):
+        for j in range(2):
+            out[i, j] = measured[i, j] + lag * velocity[i, j]
+
+
+_lagged_compiled = jit(_lagged) if COMPILED_AVAILABLE else None
 
 
 class Guide(Protocol):
@@ -97,7 +109,11 @@ class GuidanceInput:
                     + self.anchor * (measured - self.reference), self.edge_length, iterations=1)
             qp_state = self.reference
         elif self.lag:  # where the hardpoints will be when this command acts
-            qp_state = measured + self.lag * velocity[:, :2]
+            if _lagged_compiled is not None:
+                qp_state = np.empty((measured.shape[0], 2))
+                _lagged_compiled(measured, velocity, self.lag, qp_state)
+            else:
+                qp_state = measured + self.lag * velocity[:, :2]
         else:
             qp_state = measured
         result = self.guide.solve(qp_state, time)

@@ -43,14 +43,14 @@ WATCHED_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_B
 
 
 def _read(site_xpos: np.ndarray, cvel: np.ndarray, subtree_com: np.ndarray,
-          sites: np.ndarray, bodies: np.ndarray, roots: np.ndarray,
-          warning_counts: np.ndarray, watched: np.ndarray, qpos: np.ndarray,
-          position: np.ndarray, velocity: np.ndarray) -> bool:
-    """Write position (P, 3) [m] and world velocity (P, 3) [m/s] of sites
-    ``sites`` (P,), on bodies ``bodies`` whose roots are ``roots``; return
-    whether no warning of ``watched`` has a count and qpos is finite."""
-    for k in range(sites.shape[0]):
-        s, b, r = sites[k], bodies[k], roots[k]
+          index: np.ndarray, warning_counts: np.ndarray, watched: np.ndarray,
+          qpos: np.ndarray, position: np.ndarray, velocity: np.ndarray) -> bool:
+    """Write position (P, 3) [m] and world velocity (P, 3) [m/s] of the sites
+    ``index[0]`` (P,), on the bodies ``index[1]`` whose roots are
+    ``index[2]``; return whether no warning of ``watched`` has a count and
+    qpos is finite."""
+    for k in range(index.shape[1]):
+        s, b, r = index[0, k], index[1, k], index[2, k]
         x0, x1, x2 = site_xpos[s, 0], site_xpos[s, 1], site_xpos[s, 2]
         d0, d1, d2 = x0 - subtree_com[r, 0], x1 - subtree_com[r, 1], x2 - subtree_com[r, 2]
         w0, w1, w2 = cvel[b, 0], cvel[b, 1], cvel[b, 2]
@@ -97,23 +97,26 @@ class SampleReader:
         self.sites = np.asarray(sites, dtype=np.int64).copy()
         self.bodies = model.site_bodyid[self.sites].astype(np.int64)
         self.roots = model.body_rootid[self.bodies].astype(np.int64)
+        self._index = np.stack([self.sites, self.bodies, self.roots])  # (3, P) for the kernel
         self.compiled = compiled and _read_compiled is not None
         """The numba kernel reads (False: ``mj_objectVelocity`` per site)."""
         self._site_list = [int(site) for site in self.sites]
         self._buffer = np.zeros(6)
         self._warning_counts = data.warning.number  # a live view of MuJoCo's counters
         self._watched = np.array([int(w) for w in WATCHED_WARNINGS], dtype=np.int64)
+        # Views of mjData's arrays, made once: MuJoCo allocates them with the
+        # data and never moves them, and each attribute read makes a new view.
+        self._arrays = (data.site_xpos, data.cvel, data.subtree_com, self._index,
+                        self._warning_counts, self._watched, data.qpos)
 
     def read(self, position: np.ndarray, velocity: np.ndarray) -> bool:
         """Write the sites' positions (P, 3) [m] and world linear velocities
         (P, 3) [m/s], C-contiguous float64 rows, as mj_objectVelocity gives
         them; return True when the state is sound (no watched warning, qpos
         finite)."""
-        data = self.data
         if self.compiled:
-            return _read_compiled(data.site_xpos, data.cvel, data.subtree_com, self.sites,
-                                  self.bodies, self.roots, self._warning_counts, self._watched,
-                                  data.qpos, position, velocity)
+            return _read_compiled(*self._arrays, position, velocity)
+        data = self.data
         site_velocities(self.model, data, self._site_list, velocity, self._buffer)
         position[:] = data.site_xpos[self.sites]
         return not self.warnings() and bool(np.isfinite(data.qpos).all())

@@ -11,6 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from controllers import guidance_input
 from controllers.guidance_input import FEEDFORWARD_WINDOW, GuidanceInput
 from controllers.velocity_integral import VelocityIntegral
 
@@ -91,3 +92,17 @@ def test_reference_anchor_pulls_toward_the_plant():
     # r_k - p = (1 - a)^k (r_0 - p) along a translation (the projection keeps it)
     np.testing.assert_allclose(command.reference - p, 0.9 ** 2 * (SQUARE - p), atol=1e-12)
     assert guide.seen[-1] == pytest.approx(command.reference)
+
+
+@pytest.mark.skipif(guidance_input._lagged_compiled is None, reason="numba is not installed")
+def test_compiled_lag_compensation_is_numpys_bit_for_bit() -> None:
+    """The QP's state p + tau v as one compiled call: the same floats as numpy's
+    two operations, on the strided views the physics loop passes."""
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        hardpoints = rng.normal(scale=rng.choice([1e-3, 1.0, 1e3]), size=(4, 3))
+        velocity = rng.normal(size=(4, 3))
+        tau = float(rng.uniform(0.0, 0.2))
+        out = np.empty((4, 2))
+        guidance_input._lagged_compiled(hardpoints[:, :2], velocity, tau, out)
+        np.testing.assert_array_equal(out, hardpoints[:, :2] + tau * velocity[:, :2])
