@@ -182,7 +182,7 @@ def row_families(params: QpParams, zoh: ZohBounds | None = None) -> list[RowFami
     return families
 
 
-@dataclass
+@dataclass(slots=True)
 class QpResult:
     """Outcome of one control step.
 
@@ -511,7 +511,7 @@ class CbfQp:
         barrier holds on the whole held period (``QpResult.zoh_scale``,
         :attr:`scaled_steps`).
         """
-        workspace = self._fused_workspace()
+        workspace = self._primary.ready_workspace() if self._fusable else None
         clear = False  # the certificate's skip test passed in the compiled step
         if workspace is not None:
             step = self._assemble_and_solve(p, workspace)

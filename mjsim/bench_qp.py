@@ -43,6 +43,13 @@ from mjsim.scenario import Scenario
 CVXPY_STRIDE = 10
 """Default: cvxpy is timed on every CVXPY_STRIDE-th state (it is the slow side)."""
 
+QP_ROUNDS = 3
+"""Timed passes over the states, each side (CbfQp, cvxpy) from a fresh
+solver: the reported median is the least of the passes' medians, the pass
+the machine's load disturbed least (load only ever adds time; on this
+shared machine one pass's median moves by up to ~20 %). Every pass's median
+is reported too."""
+
 # Edge right-hand sides below EDGE_RHS_FLUSH are set to 0 in the cvxpy model
 # too (as CbfQp does). Here it is also a work-around for cvxpy/cvxpy#2235:
 # when only OSQP's ``u`` changes, cvxpy updates ``u`` alone, OSQP compares it
@@ -217,8 +224,9 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
     """Median time of one control step, CbfQp vs cvxpy, on the same states.
 
     Each side first solves ``states[0]`` untimed (OSQP set-up, cvxpy's
-    one-off canonicalization), then solves the states in order, warm-started.
-    The garbage collector is off while timing.
+    one-off canonicalization), then solves the states in order, warm-started;
+    QP_ROUNDS such passes each, from fresh solvers, of which the least median
+    is reported (:data:`QP_ROUNDS`). The garbage collector is off while timing.
 
     Args:
         states: Positions, (T, 4, 2) [m], e.g. ``run_kinematic(...).p``.
@@ -250,39 +258,59 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         try:
-            ours, ours_cost, ours_u, ours_fallback = _time_cbf_qp(params, states)
+            rounds = [_time_cbf_qp(params, states) for _ in range(QP_ROUNDS)]
+            _, ours_cost, ours_u, ours_fallback = rounds[0]
+            if any(not np.array_equal(r[2], ours_u) for r in rounds[1:]):
+                raise RuntimeError("CbfQp is not deterministic: the timed passes differ")
+            ours_rounds = [float(np.median(r[0])) for r in rounds]
             osqp_times, osqp_cost, osqp_u, osqp_fallback = _time_cbf_qp(params, states,
                                                                         solver="osqp")
-            ours_subset, ours_subset_cost, _, _ = _time_cbf_qp(params, subset)
-            cvx = CvxpyQp(params)
-            cvx.set_state(subset[0])
-            cvx.solve()
+            subset_rounds = [_time_cbf_qp(params, subset) for _ in range(QP_ROUNDS)]
+            ours_subset_cost = subset_rounds[0][1]
+            ours_subset_rounds = [float(np.median(r[0])) for r in subset_rounds]
             rows = CbfQp(params)  # only to check cvxpy's answers, outside the timed region
-            theirs, rel_diff, optimal = np.empty(len(subset)), [], []
-            not_optimal = infeasible = 0
-            for k, p in enumerate(subset):
-                start = time.perf_counter_ns()
-                cvx.set_state(p)
-                solution = cvx.solve()
-                theirs[k] = (time.perf_counter_ns() - start) * 1e-3
-                not_optimal += solution.status != "optimal"
-                optimal.append(solution.status == "optimal")
-                infeasible += not violation(rows, p, solution.u, solution.slack) <= FEASIBILITY_TOL
-                ref = ours_subset_cost[k]
-                rel_diff.append(abs(solution.objective - ref) / max(abs(ref), 1e-12))
+            theirs_rounds = []
+            for round_ in range(QP_ROUNDS):
+                cvx = CvxpyQp(params)
+                cvx.set_state(subset[0])
+                cvx.solve()
+                theirs = np.empty(len(subset))
+                check = round_ == 0  # the answers are checked once, outside the timed region
+                rel_diff, optimal = [], []
+                not_optimal = infeasible = 0
+                for k, p in enumerate(subset):
+                    start = time.perf_counter_ns()
+                    cvx.set_state(p)
+                    solution = cvx.solve()
+                    theirs[k] = (time.perf_counter_ns() - start) * 1e-3
+                    if not check:
+                        continue
+                    not_optimal += solution.status != "optimal"
+                    optimal.append(solution.status == "optimal")
+                    infeasible += not violation(rows, p, solution.u,
+                                                solution.slack) <= FEASIBILITY_TOL
+                    ref = ours_subset_cost[k]
+                    rel_diff.append(abs(solution.objective - ref) / max(abs(ref), 1e-12))
+                if check:
+                    checked = (rel_diff, optimal, not_optimal, infeasible)
+                theirs_rounds.append(float(np.median(theirs)))
+            rel_diff, optimal, not_optimal, infeasible = checked
         finally:
             if gc_was_enabled:
                 gc.enable()
-    ours_med = float(np.median(ours))
-    ours_subset_med = float(np.median(ours_subset))
-    theirs_med = float(np.median(theirs))
+    ours_med = min(ours_rounds)
+    ours_subset_med = min(ours_subset_rounds)
+    theirs_med = min(theirs_rounds)
     osqp_med = float(np.median(osqp_times))
     both = ~(ours_fallback | osqp_fallback)  # states both solved (OSQP alone fails on some)
     rel_cost = (np.abs(np.subtract(ours_cost, osqp_cost))
                 / np.maximum(np.abs(ours_cost), 1e-12))[both]
     return {
         "control_step_median_us": ours_med,
+        "control_step_median_us_rounds": ours_rounds,
         "cvxpy_step_median_us": theirs_med,
+        "cvxpy_step_median_us_rounds": theirs_rounds,
+        "qp_rounds": QP_ROUNDS,
         "speedup_vs_cvxpy": theirs_med / ours_med,
         "states_cbf_qp": len(states),
         "states_cvxpy": len(subset),

@@ -56,3 +56,23 @@ def test_period_hook_runs_after_each_period_and_leaves_the_run_unchanged() -> No
     a, b = hooked.arrays(), plain.arrays()
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_qp_bench_reports_the_least_of_its_passes_and_checks_cvxpy() -> None:
+    """bench_qp on 60 states of the paper run: each side's median is the least
+    of its QP_ROUNDS passes' medians, the speed-up is their ratio, and cvxpy's
+    answers agree with CbfQp's optimum (an independent modelling and solver)."""
+    from mjsim.bench_qp import QP_ROUNDS, bench_qp
+    from mjsim.kinematic import run_kinematic
+
+    scenario = load_scenario()
+    states = run_kinematic(scenario.with_overrides(**{"sim.duration": 6.0})).p[:60]
+    result = bench_qp(states, scenario, cvxpy_stride=6)
+    ours, theirs = result["control_step_median_us_rounds"], result["cvxpy_step_median_us_rounds"]
+    assert result["qp_rounds"] == QP_ROUNDS == len(ours) == len(theirs)
+    assert result["control_step_median_us"] == min(ours) > 0
+    assert result["cvxpy_step_median_us"] == min(theirs) > 0
+    assert result["speedup_vs_cvxpy"] == result["cvxpy_step_median_us"] / min(ours)
+    assert (result["states_cbf_qp"], result["states_cvxpy"]) == (60, 10)
+    assert result["cvxpy_infeasible"] == 0 and result["qp_fallbacks_daqp"] == 0
+    assert result["objective_max_rel_diff_optimal"] < 1e-3
