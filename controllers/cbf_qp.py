@@ -388,7 +388,7 @@ class CbfQp:
                          and not self._kernel.python_families
                          and isinstance(self._primary, DaqpSolver))
         """A step can be one compiled call once DAQP's workspace is set up
-        (:meth:`_assemble_and_solve`)."""
+        (:meth:`fused_step`)."""
         self._step_out = StepOut(self.num_rows, params.num_obstacles)
         self._skip_test = np.array((0.0, 0.0) if self._zoh is None else (
             self._zoh.period, self._zoh.projection_allowance(params.delta_min)
@@ -511,19 +511,82 @@ class CbfQp:
         barrier holds on the whole held period (``QpResult.zoh_scale``,
         :attr:`scaled_steps`).
         """
+        fused = self.fused_step()
+        if fused is not None:  # one compiled call: rows, checks, DAQP
+            workspace, first, out = fused
+            c = self._kernel.constants
+            c[layout.TARGET_X], c[layout.TARGET_Y] = self._kernel.clf.target
+            compiled_qp_step(p, self._step_context, workspace.step_context, first, out)
+            return self.finish_fused(p, out, first, workspace)
+        block, h_s = self._assemble(p)
+        rejected = ("non-finite state" if not np.isfinite(p).all()
+                    else None if self._rows_finite else "non-finite rows")
+        return self._finish(p, block, h_s, None if rejected else self._solve_assembled(),
+                            rejected, False)
+
+    def fused_step(self) -> tuple[DaqpWorkspace, bool, np.ndarray] | None:
+        """What one compiled step of eq. (19) needs, when :meth:`solve` would
+        take one (every row family compiled, DAQP's C-API workspace set up),
+        else None: (the workspace, whether it is its first step since set-up,
+        taken here; a fresh output array, :class:`~controllers.qp_step_compiled.StepOut`,
+        of which the result keeps views).
+        The step's arguments are then (p, :attr:`step_context`,
+        ``workspace.step_context``, first, out), with the CLF target written
+        into the constants (``rows_compiled.TARGET_X/Y``); its result is
+        :meth:`finish_fused`'s."""
         workspace = self._primary.ready_workspace() if self._fusable else None
-        clear = False  # the certificate's skip test passed in the compiled step
-        if workspace is not None:
-            step = self._assemble_and_solve(p, workspace)
-            if step.__class__ is QpResult:  # DAQP's answer, accepted as it is
-                self.solves += 1
-                return step
-            block, h_s, solution, rejected, clear = step
-        else:
-            block, h_s = self._assemble(p)
-            rejected = ("non-finite state" if not np.isfinite(p).all()
-                        else None if self._rows_finite else "non-finite rows")
-            solution = None if rejected else self._solve_assembled()
+        if workspace is None:
+            return None
+        return workspace, workspace.take_first(), np.empty(self._step_out.size)
+
+    @property
+    def step_context(self) -> np.ndarray | None:
+        """The compiled step's context of this QP's buffers (None when it takes none)."""
+        return self._step_context
+
+    def finish_fused(self, p: np.ndarray, out: np.ndarray, first: bool,
+                     workspace: DaqpWorkspace) -> QpResult:
+        """The result of the compiled step at positions p (4, 2) [m] that
+        wrote ``out`` (:meth:`fused_step`): DAQP's answer as it is when it is
+        accepted and needs no certificate (no sampled-data bounds, or its skip
+        test passed); else the rest of :meth:`solve` (OSQP, the relaxation,
+        the certificate, the fallback), on the same floats and decisions as
+        the two-call path."""
+        layout_out = self._step_out
+        (h_s, lower_changed, rows_finite, nearest, stage, exitflag, iterations, violation,
+         update_flag, clear) = out[:STEP_OUT_SIZE].tolist()
+        self._kernel.nearest_h = nearest
+        self._rows_finite = rows_finite == 1.0
+        if lower_changed:
+            self._lower_changed = True
+        block = out[layout_out.block].reshape(-1, 7)
+        if (exitflag == EXIT_OPTIMAL and stage == STAGE_SOLVED and update_flag == 0.0
+                and violation <= FEASIBILITY_TOL and (clear == 1.0 or self._zoh is None)):
+            # finish_c's accepted answer, and _finish's QpResult of it (no relaxation,
+            # no polygon rows on this path, zoh_scale 1).
+            self.solves += 1
+            return QpResult(out[layout_out.u].reshape(4, 2), out[layout_out.slack], DAQP_STATUS,
+                            False, int(iterations), block, h_s, h_polygon=_NO_POLYGONS,
+                            y=out[layout_out.y])
+        if stage != STAGE_SOLVED:
+            workspace.restore_first(first)  # nothing was handed to DAQP
+            return self._finish(p, block, h_s, None, "non-finite state"
+                                if stage == STAGE_BAD_STATE else "non-finite rows", False)
+        solution = self._primary.finish_c(self._A, int(exitflag), int(iterations), violation,
+                                          int(update_flag), out[layout_out.x], out[layout_out.y])
+        if solution.x is None:
+            self.osqp_fallbacks += 1
+            solution = self._osqp.solve(self._A, self._lower, self._upper, True)
+            self._lower_changed = False
+            return self._finish(p, block, h_s, solution, None, False)  # the full certificate
+        return self._finish(p, block, h_s, solution, None, clear == 1.0)
+
+    def _finish(self, p: np.ndarray, block: np.ndarray, h_s: float,
+                solution: QpSolution | None, rejected: str | None, clear: bool) -> QpResult:
+        """:meth:`solve` after the first solve of the assembled rows at p:
+        the rejection of rows no solver can take, the sampled-data
+        relaxation, the fallback count and the certificate (skipped when
+        ``clear``: its skip test passed on the compiled step)."""
         self.solves += 1
         if rejected is not None:  # rows no solver can take
             return self._rejected(block, h_s, rejected)
@@ -549,53 +612,6 @@ class CbfQp:
         (:mod:`controllers.qp_step_compiled`: every row family compiled, the
         C-API workspace set up), else None."""
         return self._primary.ready_workspace() if self._fusable else None
-
-    def _assemble_and_solve(self, p: np.ndarray, workspace: DaqpWorkspace
-                            ) -> QpResult | tuple[np.ndarray, float, QpSolution | None,
-                                                  str | None, bool]:
-        """_assemble, the state and row checks and _solve_assembled's DAQP step
-        at positions p (4, 2) [m], in one compiled call (the same floats and
-        the same decisions); OSQP still takes the step DAQP does not settle.
-
-        Returns:
-            the step's QpResult when DAQP's answer is accepted and needs no
-            certificate (no sampled-data bounds, or its skip test passed): what
-            :meth:`solve` would build from it; else the rest of the step's
-            inputs, (block, h_s, solution or None, the rejection reason or
-            None, whether DAQP's accepted answer passed the skip test).
-        """
-        kernel, layout_out = self._kernel, self._step_out
-        c = kernel.constants
-        c[layout.TARGET_X], c[layout.TARGET_Y] = kernel.clf.target
-        first = workspace.take_first()
-        out = np.empty(layout_out.size)  # the result's arrays are views of it
-        compiled_qp_step(p, self._step_context, workspace.step_context, first, out)
-        (h_s, lower_changed, rows_finite, nearest, stage, exitflag, iterations, violation,
-         update_flag, clear) = out[:STEP_OUT_SIZE].tolist()
-        kernel.nearest_h = nearest
-        self._rows_finite = rows_finite == 1.0
-        if lower_changed:
-            self._lower_changed = True
-        block = out[layout_out.block].reshape(-1, 7)
-        if (exitflag == EXIT_OPTIMAL and stage == STAGE_SOLVED and update_flag == 0.0
-                and violation <= FEASIBILITY_TOL and (clear == 1.0 or self._zoh is None)):
-            # finish_c's accepted answer, and solve's QpResult of it (no relaxation,
-            # no polygon rows on this path, zoh_scale 1).
-            return QpResult(out[layout_out.u].reshape(4, 2), out[layout_out.slack], DAQP_STATUS,
-                            False, int(iterations), block, h_s, h_polygon=_NO_POLYGONS,
-                            y=out[layout_out.y])
-        if stage != STAGE_SOLVED:
-            workspace.restore_first(first)  # nothing was handed to DAQP
-            return block, h_s, None, ("non-finite state" if stage == STAGE_BAD_STATE
-                                      else "non-finite rows"), False
-        solution = self._primary.finish_c(self._A, int(exitflag), int(iterations), violation,
-                                          int(update_flag), out[layout_out.x], out[layout_out.y])
-        if solution.x is None:
-            self.osqp_fallbacks += 1
-            solution = self._osqp.solve(self._A, self._lower, self._upper, True)
-            self._lower_changed = False
-            return block, h_s, solution, None, False  # OSQP's answer: the full certificate
-        return block, h_s, solution, None, clear == 1.0
 
     def _solve_assembled(self) -> QpSolution:
         """The primary solver, then OSQP if it was DAQP and failed, on the
@@ -759,8 +775,11 @@ class _RingRowsKernel:
         """The fused step's context of these buffers and the QP's (they live
         as long as the QP), with the skip test's (T, e_p) ``skip``."""
         qp = self._qp
+        rows = qp._barrier_rows
         return step_context(self.constants, self.rows, self.discs, self.vehicle_discs, qp._A,
-                            qp._lower, qp._upper, qp._relaxed, self.block, self.vehicle_h, skip)
+                            qp._lower, qp._upper, qp._relaxed, self.block, self.vehicle_h, skip,
+                            sampled=qp._zoh is not None,
+                            barrier_rows=rows if isinstance(rows, slice) else None)
 
     def fill(self, p: np.ndarray) -> tuple[np.ndarray, float]:
         """CbfQp._assemble at positions p (4, 2) [m]: (block (M, 7), h_s)."""

@@ -74,7 +74,6 @@ from __future__ import annotations
 
 import math
 import re
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,11 +88,19 @@ from controllers.pursuit import (
     S_CENTROID_Y,
     S_FLOWN_X,
     S_FLOWN_Y,
+    S_GOAL_X,
+    S_GOAL_Y,
+    S_HELD,
+    S_REMAINING,
     S_SEGMENT,
     compiled_pursue,
+    compiled_watch,
+    forget,
     new_state,
     pursue,
     route_arrays,
+    step_context,
+    watch,
 )
 from controllers.route import (
     ClearanceGrid,
@@ -106,9 +113,6 @@ from controllers.route import (
 
 ACTIVE_ROW_TOL = 1e-6
 """A row counts as active at x when a_r x >= upper_r - ACTIVE_ROW_TOL (scaled by |a_r|)."""
-
-SLACK_TOL = 1e-6
-"""zeta_1 above this means the CLF target row is held (its multiplier 2 w1 zeta_1 > 0)."""
 
 _OBSTACLE_NAME = re.compile(r"(?:^|_)(obstacle|polygon)(\d+)")
 
@@ -254,19 +258,22 @@ class EscapeGuidance:
         self.preferred_clearance = qp_params.edge_length / math.sqrt(2.0)
         """The square's circumradius [m]: it passes this in any orientation."""
         self._window = max(1, int(round(settings.stall_window / period)))
-        self._remaining: deque[float] = deque(maxlen=self._window + 1)
-        self._held_steps = 0  # consecutive steps with the CLF row held
         self._walls: list[ConvexObstacle] = []
         self._target_xy = (float(self.target[0]), float(self.target[1]))
-        self._pursuit = new_state(self._target_xy, settings.lookahead, settings.resolution)
-        """The step's centroid, flown point and carrot (:mod:`controllers.pursuit`)."""
+        # Stalls are looked for only farther than the standoff from the target
+        # (as the rest-based detector of mjsim.metrics does).
+        self._pursuit, self._ring = new_state(
+            self._target_xy, settings.lookahead, settings.resolution, self._window,
+            qp_params.standoff_radius, settings.stall_speed * self._window * period)
+        """The step's centroid, flown point, carrot and stall window, and the
+        window's ring of remaining route lengths (:mod:`controllers.pursuit`)."""
         self._route = NO_ROUTE
         """The route being followed: (points (K, 2), segment lengths, lengths after) [m]."""
         self._pursue = compiled_pursue or pursue
-        self._stall_progress = settings.stall_speed * self._window * period
-        self._short_of = qp_params.standoff_radius
-        """Stalls are looked for only farther than this from the target (as
-        the rest-based detector of mjsim.metrics does) [m]."""
+        self._watch = compiled_watch or watch
+        self.step_context = step_context(self._pursuit, self._ring, *self._route)
+        """The step's arrays by address, for a compiled caller
+        (:func:`~controllers.pursuit.step_context`); rebuilt with the route."""
         self.state = EscapeState()
         self.goal = self._target_xy
         """The CLF target of the last step, (x, y) [m]."""
@@ -406,6 +413,7 @@ class EscapeGuidance:
         """Make the polyline ``points`` (K, 2) [m] the route the carrot runs on."""
         self._route = route_arrays(points)
         self._pursuit[S_SEGMENT] = 0
+        self.step_context = step_context(self._pursuit, self._ring, *self._route)
 
     def _start(self, centroid: np.ndarray) -> None:
         self._started = True
@@ -420,37 +428,65 @@ class EscapeGuidance:
 
     def solve(self, p: np.ndarray, time: float) -> QpResult:
         """One control step at positions p (4, 2) [m] and time [s]."""
+        self.prepare(p)
+        result = self.qp.solve(p)
+        self.observe(p, time, result)
+        return result
+
+    def observe(self, p: np.ndarray, time: float, result: QpResult) -> None:
+        """The step's part after the QP at p (4, 2) [m], time [s], with its
+        result: the stall watch, and :meth:`stalled` on a candidate."""
+        state = self._pursuit
+        if self._watch(state, self._ring, state[S_REMAINING], result.slack[0]):
+            self.stalled(p, time, result)
+
+    def prepare(self, p: np.ndarray) -> None:
+        """The step's part before the QP, at positions p (4, 2) [m]: the
+        centroid, the flown path, the carrot (:func:`~controllers.pursuit.pursue`),
+        the start's reachability check and the end of a back-out; sets
+        :attr:`goal` and the CLF row's target."""
         state = self._pursuit
         if self._pursue(p, state, *self._route):  # a new point of the flown path
-            self._flown.append((float(state[S_FLOWN_X]), float(state[S_FLOWN_Y])))
+            self.flown_to()
         if not self._started:
             self._start(state[[S_CENTROID_X, S_CENTROID_Y]])
-        if self._onward is not None:
-            gx, gy, remaining, cx, cy = state[:5].tolist()
-            if (remaining <= 2.0 * self._settings.resolution
-                    or self._out_of_gap(p, self._gap, self._onward[0])):
-                self._follow(self._onward)  # backed out: on along the route from here
-                self._onward = None
-                self._remaining.clear()  # the remaining length jumps up: not a stall
-                self._pursue(p, state, *self._route)  # c is the flown point: nothing added
-        gx, gy, remaining, cx, cy = state[:5].tolist()
-        self.goal = (gx, gy)
+        if self._onward is not None and (
+                state[S_REMAINING] <= 2.0 * self._settings.resolution
+                or self._out_of_gap(p, self._gap, self._onward[0])):
+            self._follow(self._onward)  # backed out: on along the route from here
+            self._onward = None
+            forget(state)  # the remaining length jumps up: not a stall
+            self._pursue(p, state, *self._route)  # c is the flown point: nothing added
+        self.set_goal()
+
+    def compiled_ready(self) -> bool:
+        """Whether a compiled caller may take this step's pursuit and watch
+        itself (:attr:`step_context`): the layer has started and no back-out
+        is being flown (whose end :meth:`prepare` checks in Python)."""
+        return self._started and self._onward is None
+
+    def flown_to(self) -> None:
+        """Add the step's flown point (written by the pursuit) to the flown path."""
+        state = self._pursuit
+        self._flown.append((float(state[S_FLOWN_X]), float(state[S_FLOWN_Y])))
+
+    def set_goal(self) -> None:
+        """:attr:`goal` and the CLF row's target from the step's carrot."""
+        self.goal = (float(self._pursuit[S_GOAL_X]), float(self._pursuit[S_GOAL_Y]))
         self._clf.target = self.goal
-        result = self.qp.solve(p)
-        self._remaining.append(remaining)
-        self._held_steps = self._held_steps + 1 if float(result.slack[0]) > SLACK_TOL else 0
-        if (len(self._remaining) > self._window and self._held_steps > self._window
-                and remaining > self._short_of
-                and self._remaining[0] - remaining < self._stall_progress):
-            centroid = np.array([cx, cy])
-            multipliers = kkt_multipliers(self.qp, p, result)
-            holding = [n for n in multipliers if n != "clf_target" and n != "clf_circle"]
-            if holding:
-                self._detected(time, centroid, multipliers, p)
-            else:  # slow, but held by nothing: look again a tenth of a window later
-                for _ in range(max(1, self._window // 10)):
-                    self._remaining.popleft()
-        return result
+
+    def stalled(self, p: np.ndarray, time: float, result: QpResult) -> None:
+        """The step at p (4, 2) [m] with QP result ``result`` is a stall
+        candidate (:func:`~controllers.pursuit.watch`): find the rows that hold
+        the formation; an equilibrium when a barrier or shape row does."""
+        state = self._pursuit
+        centroid = np.array([state[S_CENTROID_X], state[S_CENTROID_Y]])
+        multipliers = kkt_multipliers(self.qp, p, result)
+        holding = [n for n in multipliers if n != "clf_target" and n != "clf_circle"]
+        if holding:
+            self._detected(time, centroid, multipliers, p)
+        else:  # slow, but held by nothing: look again a tenth of a window later
+            forget(state, max(1, self._window // 10))
 
     def _detected(self, time: float, centroid: np.ndarray, multipliers: dict[str, float],
                   ring: np.ndarray | None = None) -> None:
@@ -461,8 +497,8 @@ class EscapeGuidance:
                             if (i := _obstacle_index(name, self._num_discs)) is not None})
         detection = Detection(time, centroid.copy(), multipliers, tuple(obstacles))
         self.state.detections.append(detection)
-        self._remaining.clear()
-        self._held_steps = 0
+        forget(self._pursuit)
+        self._pursuit[S_HELD] = 0.0
         if self.params is None or self.state.gave_up_time is not None:
             return
         if len(self.state.detections) > self.params.max_replans:

@@ -33,6 +33,7 @@ import numpy as np
 from controllers.cbf_qp import QpResult
 from controllers.compiled import COMPILED_AVAILABLE, jit
 from controllers.geometry import project_edges
+from controllers.guidance_compiled import CompiledSample
 from controllers.velocity_integral import VelocityIntegral
 
 FEEDFORWARD_WINDOW = 5
@@ -83,6 +84,9 @@ class GuidanceInput:
         self.use_reference, self.lag, self.anchor, self.tracking = (use_reference, lag, anchor,
                                                                     tracking)
         self.integral, self.barrier_rows = integral, barrier_rows
+        self._compiled = None if use_reference or barrier_rows is None else \
+            CompiledSample.create(guide, integral, lag)
+        """The measured step as one compiled call, where every layer takes part."""
         self.reference = np.array(start, dtype=float)
         """The reference formation r, (4, 2) [m] (the reference realization)."""
         self._u = np.zeros((4, 2))  # the input held over the period that just ended
@@ -102,6 +106,13 @@ class GuidanceInput:
         """
         first, u_held = self._first, self._u
         self._first = False
+        if self._compiled is not None and not first:
+            taken = self._compiled.step(measured, velocity, time, u_held)
+            if taken is not None:
+                result, command = taken
+                self._u = result.u
+                return result, (command if command is not None
+                                else self._command(result, u_held, velocity))
         if self.use_reference:
             if not first:  # p_dot = u for the reference, pulled toward the plant
                 self.reference = project_edges(
@@ -127,8 +138,14 @@ class GuidanceInput:
             window = len(history) - 1
             feedforward = (history[-1] - history[0]) / (window * self.period) if window else u
             return result, feedforward + self.tracking * (self.reference - measured)
+        return result, self._command(result, None if first else u_held, velocity)
+
+    def _command(self, result: QpResult, u_held: np.ndarray | None,
+                 velocity: np.ndarray) -> np.ndarray:
+        """The measured realization's command for the QP's result: hover
+        after a fallback (the integral holds), else u plus the integral."""
         if result.fallback:  # hover; the integral holds
-            return result, np.zeros((4, 2))
+            return np.zeros((4, 2))
         # u was held over the period that just ended: integrate its error.
         rows = self.barrier_rows() if self.barrier_rows is not None else None
-        return result, self.integral.command(u, None if first else u_held, velocity[:, :2], rows)
+        return self.integral.command(result.u, u_held, velocity[:, :2], rows)

@@ -58,7 +58,9 @@ Q_LOWER, Q_UPPER, Q_RELAXED = 8, 9, 10  # (m,) float64 each
 Q_BLOCK = 11  # (M, 7) float64
 Q_VEHICLE_H, Q_NUM_VEHICLE_H = 12, 13  # (V,) float64
 Q_SKIP = 14  # (2,) float64: T [s] and e_p [m] of the certificate's skip test
-Q_SIZE = 15
+Q_SAMPLED = 15  # 1: the QP has sampled-data bounds (its answers need the certificate)
+Q_BARRIER_START, Q_BARRIER_STOP = 16, 17  # the barrier rows, a range of rows (or -1, -1)
+Q_SIZE = 18
 
 NUM_VARIABLES = 10
 """x = (vec(u) (8), zeta_1, zeta_2)."""
@@ -91,9 +93,12 @@ class StepOut:
 def step_context(constants: np.ndarray, rows: np.ndarray, discs: np.ndarray,
                  vehicle_discs: np.ndarray, A: np.ndarray, lower: np.ndarray,
                  upper: np.ndarray, relaxed: np.ndarray, block: np.ndarray,
-                 vehicle_h: np.ndarray, skip: np.ndarray) -> np.ndarray:
+                 vehicle_h: np.ndarray, skip: np.ndarray, sampled: bool = False,
+                 barrier_rows: slice | None = None) -> np.ndarray:
     """The Q_* context of these buffers (:func:`rows_and_solve`'s first
-    eleven arguments, ``skip`` = (T, e_p)), after checking each one's dtype,
+    eleven arguments, ``skip`` = (T, e_p)), with whether the QP has
+    sampled-data bounds and its barrier rows (a slice, or None when they are
+    not one range), after checking each one's dtype,
     shape and layout (the compiled step checks none). The caller keeps the
     arrays alive as long as the context is used.
 
@@ -123,6 +128,9 @@ def step_context(constants: np.ndarray, rows: np.ndarray, discs: np.ndarray,
         context[entry] = array.ctypes.data
     context[Q_NUM_DISCS], context[Q_NUM_VEHICLE_DISCS] = M, vehicle_discs.shape[0]
     context[Q_NUM_ROWS], context[Q_NUM_VEHICLE_H] = m, vehicle_h.shape[0]
+    context[Q_SAMPLED] = int(sampled)
+    context[Q_BARRIER_START], context[Q_BARRIER_STOP] = (
+        (-1, -1) if barrier_rows is None else barrier_rows.indices(m)[:2])
     return context
 
 

@@ -124,6 +124,11 @@ class VelocityIntegral:
         self.value = np.zeros((n_vehicles, 2))
         """z, shape (N, 2) [m/s]."""
         self._inside = _command_inside_compiled if compiled else None
+        self.compiled = self._inside is not None
+        """The common case runs compiled (:func:`_command_inside`)."""
+        self.constants = np.array([self._step, self._limit, self._command_limit])
+        """(k_I T, z_max [m/s], u_max [m/s]), for a compiled caller of
+        :func:`_command_inside` (:mod:`controllers.guidance_compiled`)."""
 
     def command(self, u: np.ndarray, u_held: np.ndarray | None,
                 velocity: np.ndarray | None,
@@ -152,6 +157,13 @@ class VelocityIntegral:
                       integrate, self._step, self._limit, self._command_limit, A, upper,
                       command):
                 return command
+        return self.command_numpy(u, u_held, velocity, barriers)
+
+    def command_numpy(self, u: np.ndarray, u_held: np.ndarray | None,
+                      velocity: np.ndarray | None,
+                      barriers: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """:meth:`command` by numpy alone (what it runs when the compiled
+        common case does not apply; the same arguments)."""
         # np.minimum(np.maximum(.)) is np.clip (NaN included) at a third of its
         # call overhead; this runs once per control period in the physics loop.
         z = self.value

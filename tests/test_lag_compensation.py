@@ -35,15 +35,27 @@ def test_predicted_point_of_a_first_order_loop_moves_with_the_command():
 
 
 class RecordingQp(CbfQp):
-    """The QP, keeping every state it was solved on."""
+    """The QP, keeping every state it was solved on: through :meth:`solve`, or
+    through the compiled control sample (controllers/guidance_compiled.py),
+    whose step ends in :meth:`finish_fused`."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.states: list[np.ndarray] = []
+        self._solving = False
 
     def solve(self, p: np.ndarray) -> QpResult:
         self.states.append(np.array(p))
-        return super().solve(p)
+        self._solving = True
+        try:
+            return super().solve(p)
+        finally:
+            self._solving = False
+
+    def finish_fused(self, p: np.ndarray, *args) -> QpResult:
+        if not self._solving:  # the compiled sample's step
+            self.states.append(np.array(p))
+        return super().finish_fused(p, *args)
 
 
 @pytest.mark.parametrize("tau", [0.0, 0.08])

@@ -361,19 +361,29 @@ def test_qp_fallback_in_the_measured_loop_sends_hover_and_holds_the_integral(
     """A fallback step's velocity reference is exactly 0 (the documented hover input),
     not 0 + z, and the integral resumes from where it was."""
     from controllers.cbf_qp import QpResult
+    from controllers.guidance_compiled import CompiledSample
+    from controllers.guidance_input import GuidanceInput
 
-    real_solve = CbfQp.solve
-    calls = {"n": 0}
+    real_solve, real_step, real_compiled = CbfQp.solve, GuidanceInput.step, CompiledSample.step
+    sample = {"k": -1}
+
+    def counted(self, *args):
+        sample["k"] += 1
+        return real_step(self, *args)
+
+    def layered_at_150_to_154(self, *args):  # those samples go through CbfQp.solve
+        return None if 150 <= sample["k"] <= 154 else real_compiled(self, *args)
 
     def failing_at_150_to_154(self, p):
-        calls["n"] += 1
         result = real_solve(self, p)
-        if 151 <= calls["n"] <= 155:  # samples 150..154
+        if 150 <= sample["k"] <= 154:
             result = QpResult(u=np.zeros((4, 2)), slack=np.zeros(2), status="injected",
                               fallback=True, iterations=0, block=result.block,
                               h_shape=result.h_shape)
         return result
 
+    monkeypatch.setattr(GuidanceInput, "step", counted)
+    monkeypatch.setattr(CompiledSample, "step", layered_at_150_to_154)
     monkeypatch.setattr(CbfQp, "solve", failing_at_150_to_154)
     log = run_physics(load_scenario(), PhysicsOptions(duration=2.0, record_state=False))
     assert np.flatnonzero(log.qp_fallback).tolist() == [150, 151, 152, 153, 154]

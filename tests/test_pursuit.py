@@ -2,13 +2,15 @@
 
 Checked against a brute force: the route sampled every 0.1 mm, the
 centroid's nearest sample (from the remembered segment on), and the carrot
-found by walking the samples' arc length; and the compiled step against the
-same function run as Python, bit for bit.
+found by walking the samples' arc length; the stall watch's ring buffer
+against a ``collections.deque`` with the same length; and the compiled
+steps against the same functions run as Python, bit for bit.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 import pytest
@@ -20,12 +22,17 @@ from controllers.pursuit import (
     S_FLOWN_Y,
     S_GOAL_X,
     S_GOAL_Y,
+    S_HELD,
     S_REMAINING,
     S_SEGMENT,
+    SLACK_TOL,
     compiled_pursue,
+    compiled_watch,
+    forget,
     new_state,
     pursue,
     route_arrays,
+    watch,
 )
 
 LOOKAHEAD, RESOLUTION = 2.0, 0.1
@@ -76,7 +83,7 @@ def test_carrot_matches_a_brute_force_along_random_routes() -> None:
     for _ in range(60):
         points = random_route(rng)
         route = route_arrays(points)
-        state = new_state(TARGET, LOOKAHEAD, RESOLUTION)
+        state, _ = new_state(TARGET, LOOKAHEAD, RESOLUTION)
         # Walk the centroid near the route, forward, as a formation does.
         for s in np.linspace(0.0, 1.0, 8):
             along = points[0] + s * (points[-1] - points[0])
@@ -96,7 +103,7 @@ def test_carrot_matches_a_brute_force_along_random_routes() -> None:
 
 
 def test_without_a_route_the_carrot_is_the_target_and_the_flown_path_grows_by_cells() -> None:
-    state = new_state(TARGET, LOOKAHEAD, RESOLUTION)
+    state, _ = new_state(TARGET, LOOKAHEAD, RESOLUTION)
     rng = np.random.default_rng(3)
     flown = []
     c = np.array([0.0, 0.0])
@@ -124,7 +131,7 @@ def test_compiled_step_is_the_python_step_bit_for_bit() -> None:
     rng = np.random.default_rng(11)
     for trial in range(80):
         route = route_arrays(random_route(rng)) if trial % 5 else NO_ROUTE
-        a, b = (new_state(TARGET, LOOKAHEAD, RESOLUTION) for _ in range(2))
+        (a, _), (b, _) = (new_state(TARGET, LOOKAHEAD, RESOLUTION) for _ in range(2))
         for step in range(30):
             p = ring_about(rng, rng.uniform(-2, 8, size=2))
             if step == 7:
@@ -134,3 +141,42 @@ def test_compiled_step_is_the_python_step_bit_for_bit() -> None:
             if step == 7:  # and is no point of the flown path (only the first point is)
                 assert moved_a == (step == 0)
             np.testing.assert_array_equal(a, b, err_msg=f"trial {trial}, step {step}")
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_stall_watch_is_the_detector_written_with_a_deque(compiled: bool) -> None:
+    """The window of the last W + 1 remaining lengths, the held count and the
+    candidate test, against a deque(maxlen=W + 1) and the escape layer's
+    rule written out; with clears and drops of the oldest entries between."""
+    step = compiled_watch if compiled else watch
+    if step is None:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(21)
+    window, short_of, progress = 12, 1.0, 0.05
+    state, ring = new_state(TARGET, LOOKAHEAD, RESOLUTION, window, short_of, progress)
+    remaining_log: deque[float] = deque(maxlen=window + 1)
+    held = 0
+    candidates = 0
+    remaining = 5.0
+    for k in range(3000):
+        remaining -= float(rng.choice([0.0, 0.001, 0.02]))  # often stuck, sometimes moving
+        slack = float(rng.choice([0.0, 2e-6, 0.3], p=[0.05, 0.05, 0.9]))
+        remaining_log.append(remaining)
+        held = held + 1 if slack > SLACK_TOL else 0
+        expected = (len(remaining_log) > window and held > window and remaining > short_of
+                    and remaining_log[0] - remaining < progress)
+        assert step(state, ring, remaining, slack) == expected, k
+        assert state[S_HELD] == held
+        candidates += expected
+        if expected and k % 2:  # held by nothing: drop a tenth of the window
+            forget(state, window // 10)
+            for _ in range(window // 10):
+                remaining_log.popleft()
+        elif expected or k % 397 == 0:  # a detection, or a new route: start over
+            forget(state)
+            remaining_log.clear()
+            if expected:
+                state[S_HELD], held = 0.0, 0
+        if remaining < 1.5:
+            remaining = 5.0
+    assert candidates > 20
