@@ -43,8 +43,8 @@ PHYSICS_REPEATS = 5
 
 _COMPARED_KEYS = ("physics_run_wall_s", "bare_step_wall_s", "physics_overhead_ratio",
                   "physics_overhead_us_per_step", "real_time_factor",
-                  "bare_step_real_time_factor", "physics_overhead_ratio_interleaved",
-                  "qp_failures")
+                  "bare_step_real_time_factor", "real_time_factor_vs_bare",
+                  "physics_overhead_ratio_interleaved", "qp_failures")
 """The physics keys reported again for the other kernel and period loop."""
 
 
@@ -154,6 +154,10 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
         "interleaved_bare_wall_s": interleaved_bare,
         "real_time_factor": float(recorded.t[-1]) / run_median,
         "bare_step_real_time_factor": float(recorded.t[-1]) / float(np.median(bares)),
+        # The pairs' median of RTF / bare RTF (= bare / run of each pair): the
+        # two medians above are of different samples, which this machine's load
+        # moves apart by more than the code does.
+        "real_time_factor_vs_bare": float(np.median(np.divide(bares, runs))),
         "qp_failures": int(recorded.qp_fallback.sum()),
         "physics_qp_osqp_fallbacks": physics_qp.osqp_fallbacks,
         "physics_qp_solves": physics_qp.solves,

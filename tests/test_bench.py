@@ -32,6 +32,7 @@ def test_physics_bench_replays_the_run_exactly_and_reports_its_samples(kernel: s
         result["interleaved_run_wall_s"] / result["interleaved_bare_wall_s"])
     assert result["real_time_factor"] == pytest.approx(0.3 / result["physics_run_wall_s"])
     assert result["bare_step_real_time_factor"] == pytest.approx(0.3 / result["bare_step_wall_s"])
+    assert result["real_time_factor_vs_bare"] == float(np.median(np.divide(bares, runs)))
     assert result["qp_failures"] == 0
     assert result["physics_qp_solves"] == 31
 
