@@ -230,13 +230,19 @@ def diagonal_range(scenario: Scenario) -> tuple[float, float]:
 # ---------------------------------------------------------------- building
 
 
-def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.RootElement:
+def build_scene(scenario: Scenario, payload_mass: float | None = None, *,
+                visual: bool = True) -> mjcf.RootElement:
     """Compose the full scene as MJCF.
 
     Args:
         scenario: Validated scenario (formation, obstacles, target, timestep).
         payload_mass: Total ring mass [kg], overriding ``scenario.payload.mass``;
             values below ``PAYLOAD_MASS_FLOOR`` (incl. 0) use the floor.
+        visual: False leaves out the vehicles' ``visual``-class geoms and the
+            target and standoff markers (all with contype = conaffinity = 0):
+            :func:`compile_scene`'s simulation scene, built without them
+            instead of deleting them from the compiled spec one by one
+            (0.1 s a scene).
 
     Returns:
         The root element; compile with :func:`compile_scene` or export with
@@ -245,7 +251,7 @@ def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.R
     mass = effective_payload_mass(scenario.payload.mass if payload_mass is None else payload_mass)
     root = mjcf.RootElement(model=f"{scenario.name}_formation")
     _set_options(root, scenario)
-    _add_environment(root, scenario)
+    _add_environment(root, scenario, markers=visual)
 
     p = scenario.formation.array
     d = scenario.edge_length
@@ -263,6 +269,10 @@ def build_scene(scenario: Scenario, payload_mass: float | None = None) -> mjcf.R
             key.remove()  # sized for one vehicle; the scene gets its own "hover"
         airframe = vehicle.find("body", "quadrotor")
         airframe.pos = [0.0, 0.0, 0.0]
+        if not visual:
+            for geom in vehicle.find_all("geom"):
+                if geom.dclass is not None and geom.dclass.dclass == "visual":
+                    geom.remove()
         airframe_mass = float(airframe.inertial.mass)
         for geom in vehicle.find_all("geom"):
             if geom.dclass is not None and geom.dclass.dclass in ("collision", "rotor"):
@@ -358,7 +368,7 @@ def _scene_bounds(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     return allp.min(axis=0) - _SCENE_PADDING, allp.max(axis=0) + _SCENE_PADDING
 
 
-def _add_environment(root: mjcf.RootElement, scenario: Scenario) -> None:
+def _add_environment(root: mjcf.RootElement, scenario: Scenario, markers: bool = True) -> None:
     low, high = _scene_bounds(scenario)
     centre, half = (low + high) / 2, (high - low) / 2
 
@@ -390,18 +400,19 @@ def _add_environment(root: mjcf.RootElement, scenario: Scenario) -> None:
         _add_polygon_obstacle(root, f"obstacle{m}", polygon, collision)
 
     tx, ty = scenario.target.position
-    marker = {"contype": 0, "conaffinity": 0, "group": MARKER_GROUP}
-    world.add("geom", name="target", type="cylinder", pos=[tx, ty, 0.01], size=[0.08, 0.01],
-              rgba=[0.1, 0.8, 0.2, 1.0], **marker)
-    world.add("geom", name="target_pole", type="capsule", fromto=[tx, ty, 0, tx, ty, 2.0],
-              size=[0.02], rgba=[0.1, 0.8, 0.2, 0.6], **marker)
-    radius = scenario.target.standoff_radius
-    angles = np.linspace(0.0, 2 * np.pi, _STANDOFF_SEGMENTS + 1)
-    ring = np.stack([tx + radius * np.cos(angles), ty + radius * np.sin(angles)], axis=1)
-    for s in range(_STANDOFF_SEGMENTS):
-        world.add("geom", name=f"standoff{s}", type="capsule",
-                  fromto=[ring[s, 0], ring[s, 1], 0.01, ring[s + 1, 0], ring[s + 1, 1], 0.01],
-                  size=[0.015], rgba=[0.1, 0.8, 0.2, 0.8], **marker)
+    if markers:  # the target and the standoff circle: seen, never touched
+        marker = {"contype": 0, "conaffinity": 0, "group": MARKER_GROUP}
+        world.add("geom", name="target", type="cylinder", pos=[tx, ty, 0.01], size=[0.08, 0.01],
+                  rgba=[0.1, 0.8, 0.2, 1.0], **marker)
+        world.add("geom", name="target_pole", type="capsule", fromto=[tx, ty, 0, tx, ty, 2.0],
+                  size=[0.02], rgba=[0.1, 0.8, 0.2, 0.6], **marker)
+        radius = scenario.target.standoff_radius
+        angles = np.linspace(0.0, 2 * np.pi, _STANDOFF_SEGMENTS + 1)
+        ring = np.stack([tx + radius * np.cos(angles), ty + radius * np.sin(angles)], axis=1)
+        for s in range(_STANDOFF_SEGMENTS):
+            world.add("geom", name=f"standoff{s}", type="capsule",
+                      fromto=[ring[s, 0], ring[s, 1], 0.01, ring[s + 1, 0], ring[s + 1, 1], 0.01],
+                      size=[0.015], rgba=[0.1, 0.8, 0.2, 0.8], **marker)
 
     # Top-down orthographic view (a plan, like the paper's figures); for an
     # orthographic camera fovy is the vertical extent [m].
@@ -517,10 +528,10 @@ def compile_scene(scenario: Scenario, payload_mass: float | None = None,
     Raises:
         ModelMismatchError: The compiled vehicles differ from ``params``.
     """
-    root = build_scene(scenario, payload_mass)
+    root = build_scene(scenario, payload_mass, visual=visual)
     if visual:
         model = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
-    else:
+    else:  # any geom that only shows and that build_scene kept goes here
         spec = mujoco.MjSpec.from_string(root.to_xml_string(), assets=root.get_assets())
         for geom in list(spec.geoms):
             if geom.contype == 0 and geom.conaffinity == 0:

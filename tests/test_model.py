@@ -15,12 +15,14 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from mjsim.models import QUADROTOR, QUADROTOR_SCENE, model_file
 
 from controllers.vehicle import GRAVITY, QuadrotorParams
 from mjsim import assembly
 from mjsim.assembly import (
     ModelMismatchError,
     SceneIds,
+    build_scene,
     check_model_matches,
     compile_scene,
     count_obstacle_contacts,
@@ -29,7 +31,6 @@ from mjsim.assembly import (
     loop_closure_errors,
     read_vehicle_params,
 )
-from mjsim.models import QUADROTOR, QUADROTOR_SCENE, model_file
 from mjsim.scenario import Scenario, load_scenario
 
 PARAMS = QuadrotorParams()
@@ -656,6 +657,13 @@ def test_chase_camera_is_finite_when_the_target_is_the_start_centroid(paper: Sce
     np.testing.assert_allclose(model.cam_pos[cam][:2], [2.0 - 5.0, 4.0], atol=1e-9)
 
 
+def _saved(model: mujoco.MjModel) -> bytes:
+    """The model as MuJoCo saves it (mj_saveModel): every array and name."""
+    buffer = np.zeros(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return buffer.tobytes()
+
+
 def test_simulation_scene_without_visual_geoms_has_the_same_dynamics() -> None:
     """compile_scene(visual=False), the physics plant's model, drops only the
     geoms that neither collide nor weigh anything: the same bodies, masses and
@@ -678,6 +686,14 @@ def test_simulation_scene_without_visual_geoms_has_the_same_dynamics() -> None:
         np.testing.assert_array_equal(getattr(lean, name), getattr(full, name)[~visual],
                                       err_msg=name)
     np.testing.assert_array_equal(lean_ids.hardpoint_sites, full_ids.hardpoint_sites)
+    # build_scene(visual=False) leaves those geoms out; the model is the one
+    # made by deleting every such geom from the full scene's spec, byte for byte.
+    root = build_scene(scenario)
+    spec = mujoco.MjSpec.from_string(root.to_xml_string(), assets=root.get_assets())
+    for geom in list(spec.geoms):
+        if geom.contype == 0 and geom.conaffinity == 0:
+            spec.delete(geom)
+    assert _saved(spec.compile()) == _saved(lean)
 
     log = run_physics(scenario, PhysicsOptions(duration=8.0, with_safety=False,
                                                record_state=False, record_ctrl=True))
