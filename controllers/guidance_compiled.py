@@ -3,7 +3,8 @@
 In the physics runner's measured realization a control sample runs four
 layers, each with a compiled kernel of its own:
 
-1. the lag compensation, p + tau v (:mod:`controllers.guidance_input`);
+1. the lag compensation, p + tau v (:func:`lagged`, which
+   :mod:`controllers.guidance_input` calls too);
 2. the escape layer's pursuit: the centroid, the flown path and the carrot,
    which becomes the CLF row's target (:func:`controllers.pursuit.pursue`);
 3. the QP step of eq. (19): the rows, their checks and the warm-started DAQP
@@ -52,6 +53,14 @@ QP_PENDING, STALL, COMMAND_PENDING, MOVED = 1, 2, 4, 8
 """The bits of :func:`sample`'s code (module docstring)."""
 
 
+def lagged(measured: np.ndarray, velocity: np.ndarray, lag: float, out: np.ndarray) -> None:
+    """out = measured + lag * velocity[:, :2], (N, 2) [m], as numpy computes it
+    (the product, then the sum): the lag compensation's state p + tau v."""
+    for i in range(out.shape[0]):
+        for j in range(2):
+            out[i, j] = measured[i, j] + lag * velocity[i, j]
+
+
 def sample(measured: np.ndarray, velocity: np.ndarray, lag: float, qp_state: np.ndarray,
            escape: np.ndarray, qp: np.ndarray, daqp: np.ndarray, first: bool,
            out: np.ndarray, value: np.ndarray, integral: np.ndarray, u_held: np.ndarray,
@@ -72,9 +81,7 @@ def sample(measured: np.ndarray, velocity: np.ndarray, lag: float, qp_state: np.
         command: out, v_ref (4, 2) [m/s] (when COMMAND_PENDING is not set).
     """
     if lag != 0.0:
-        for i in range(4):
-            for j in range(2):
-                qp_state[i, j] = measured[i, j] + lag * velocity[i, j]
+        compiled_lagged(measured, velocity, lag, qp_state)
     state = carray(float64_at(escape[E_STATE]), STATE_SIZE)
     points = escape[E_POINTS]
     segments = points - 1 if points > 0 else 0
@@ -143,9 +150,10 @@ if COMPILED_AVAILABLE:
     from controllers.rows_compiled import NUM_CONSTANTS
     from controllers.velocity_integral import _command_inside_compiled
 
+    compiled_lagged = jit(lagged)
     compiled_sample = jit(sample) if compiled_qp_step is not None else None
 else:
-    compiled_sample = None
+    compiled_lagged = compiled_sample = None
 """:func:`sample` compiled, or None without numba or DAQP's C API."""
 
 

@@ -31,24 +31,12 @@ from typing import Protocol
 import numpy as np
 
 from controllers.cbf_qp import QpResult
-from controllers.compiled import COMPILED_AVAILABLE, jit
 from controllers.geometry import project_edges
-from controllers.guidance_compiled import CompiledSample
+from controllers.guidance_compiled import CompiledSample, compiled_lagged
 from controllers.velocity_integral import VelocityIntegral
 
 FEEDFORWARD_WINDOW = 5
 """Control periods over which the reference velocity is averaged (50 ms at 100 Hz)."""
-
-
-def _lagged(measured: np.ndarray, velocity: np.ndarray, lag: float, out: np.ndarray) -> None:
-    """out = measured + lag * velocity[:, :2], (N, 2) [m], as numpy computes it
-    (the product, then the sum; one call instead of three in the physics loop)."""
-    for i in range(out.shape[0]):
-        for j in range(2):
-            out[i, j] = measured[i, j] + lag * velocity[i, j]
-
-
-_lagged_compiled = jit(_lagged) if COMPILED_AVAILABLE else None
 
 
 class Guide(Protocol):
@@ -120,9 +108,9 @@ class GuidanceInput:
                     + self.anchor * (measured - self.reference), self.edge_length, iterations=1)
             qp_state = self.reference
         elif self.lag:  # where the hardpoints will be when this command acts
-            if _lagged_compiled is not None:
+            if compiled_lagged is not None:  # one call, not three, in the physics loop
                 qp_state = np.empty((measured.shape[0], 2))
-                _lagged_compiled(measured, velocity, self.lag, qp_state)
+                compiled_lagged(measured, velocity, self.lag, qp_state)
             else:
                 qp_state = measured + self.lag * velocity[:, :2]
         else:

@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from controllers import guidance_input
+from controllers.guidance_compiled import compiled_lagged
 from controllers.guidance_input import FEEDFORWARD_WINDOW, GuidanceInput
 from controllers.velocity_integral import VelocityIntegral
 
@@ -94,7 +94,7 @@ def test_reference_anchor_pulls_toward_the_plant():
     assert guide.seen[-1] == pytest.approx(command.reference)
 
 
-@pytest.mark.skipif(guidance_input._lagged_compiled is None, reason="numba is not installed")
+@pytest.mark.skipif(compiled_lagged is None, reason="numba is not installed")
 def test_compiled_lag_compensation_is_numpys_bit_for_bit() -> None:
     """The QP's state p + tau v as one compiled call: the same floats as numpy's
     two operations, on the strided views the physics loop passes."""
@@ -104,5 +104,5 @@ def test_compiled_lag_compensation_is_numpys_bit_for_bit() -> None:
         velocity = rng.normal(size=(4, 3))
         tau = float(rng.uniform(0.0, 0.2))
         out = np.empty((4, 2))
-        guidance_input._lagged_compiled(hardpoints[:, :2], velocity, tau, out)
+        compiled_lagged(hardpoints[:, :2], velocity, tau, out)
         np.testing.assert_array_equal(out, hardpoints[:, :2] + tau * velocity[:, :2])
