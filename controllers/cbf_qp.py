@@ -534,7 +534,7 @@ class CbfQp:
         ``workspace.step_context``, first, out), with the CLF target written
         into the constants (``rows_compiled.TARGET_X/Y``); its result is
         :meth:`finish_fused`'s."""
-        workspace = self._primary.ready_workspace() if self._fusable else None
+        workspace = self._fused_workspace()
         if workspace is None:
             return None
         return workspace, workspace.take_first(), np.empty(self._step_out.size)
