@@ -73,10 +73,9 @@ from controllers.cbf_rows import (
     VehiclePolygonRows,
 )
 from controllers.convex import ConvexObstacle
-from controllers.daqp_c import EXIT_OPTIMAL, DaqpWorkspace
+from controllers.daqp_c import DaqpWorkspace
 from controllers.qp_solvers import (
     DAQP_STATUS,  # also re-exported
-    FEASIBILITY_TOL,  # also re-exported
     OSQP_SETTINGS,  # noqa: F401  (re-exported: mjsim.bench_qp's docs)
     SOLVERS,
     DaqpSolver,
@@ -84,9 +83,13 @@ from controllers.qp_solvers import (
     QpSolution,
 )
 from controllers.qp_step_compiled import (
+    OUT_ACCEPTED,
+    OUT_H_S,
+    OUT_ITERATIONS,
+    OUT_LOWER_CHANGED,
+    OUT_NEAREST,
     STAGE_BAD_STATE,
     STAGE_SOLVED,
-    STEP_OUT_SIZE,
     StepOut,
     compiled_qp_step,
     step_context,
@@ -182,7 +185,6 @@ def row_families(params: QpParams, zoh: ZohBounds | None = None) -> list[RowFami
     return families
 
 
-@dataclass(slots=True)
 class QpResult:
     """Outcome of one control step.
 
@@ -210,19 +212,72 @@ class QpResult:
             < 0 at its lower bound, 0 inactive; stationarity is
             P x + A^T y = 0 with P = diag(1 (x8), 2 w1, 2 w2) (eq. (19)'s
             KKT conditions). NaN on a fallback.
+
+    The result of an answer the compiled step accepted (:meth:`of_step`)
+    holds ``u``, a view of the step's output; slack, iterations, block,
+    h_shape and y are read from that output when first asked (a numpy view
+    costs about 0.5 us on a slow interpreter, and a controller needs only u).
     """
 
-    u: np.ndarray
-    slack: np.ndarray
-    status: str
-    fallback: bool
-    iterations: int
-    block: np.ndarray
-    h_shape: float
-    zoh_scale: float = 1.0
-    relaxed: bool = False
-    h_polygon: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    y: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    __slots__ = ("_block", "_h_shape", "_iterations", "_slack", "_step", "_y", "fallback",
+                 "h_polygon", "relaxed", "status", "u", "zoh_scale")
+
+    def __init__(self, u: np.ndarray, slack: np.ndarray, status: str, fallback: bool,
+                 iterations: int, block: np.ndarray, h_shape: float, zoh_scale: float = 1.0,
+                 relaxed: bool = False, h_polygon: np.ndarray | None = None,
+                 y: np.ndarray | None = None) -> None:
+        self.u, self._slack, self.status, self.fallback = u, slack, status, fallback
+        self._iterations, self._block, self._h_shape = iterations, block, h_shape
+        self.zoh_scale, self.relaxed = zoh_scale, relaxed
+        self.h_polygon = np.zeros(0) if h_polygon is None else h_polygon
+        self._y = np.zeros(0) if y is None else y
+        self._step: tuple[np.ndarray, StepOut] | None = None
+
+    @classmethod
+    def of_step(cls, out: np.ndarray, layout_out: StepOut) -> QpResult:
+        """The result of the accepted answer (DAQP_STATUS, no relaxation, no
+        polygon rows, zoh_scale 1) that the compiled step wrote into ``out``."""
+        result = cls.__new__(cls)
+        result.u = out[layout_out.u].reshape(4, 2)
+        result.status, result.fallback, result.zoh_scale, result.relaxed = (
+            DAQP_STATUS, False, 1.0, False)
+        result.h_polygon = _NO_POLYGONS
+        result._slack = result._iterations = result._block = result._h_shape = result._y = None
+        result._step = (out, layout_out)
+        return result
+
+    @property
+    def slack(self) -> np.ndarray:
+        if self._slack is None:
+            out, layout_out = self._step
+            self._slack = out[layout_out.slack]
+        return self._slack
+
+    @property
+    def iterations(self) -> int:
+        if self._iterations is None:
+            self._iterations = int(self._step[0][OUT_ITERATIONS])
+        return self._iterations
+
+    @property
+    def block(self) -> np.ndarray:
+        if self._block is None:
+            out, layout_out = self._step
+            self._block = out[layout_out.block].reshape(-1, 7)
+        return self._block
+
+    @property
+    def h_shape(self) -> float:
+        if self._h_shape is None:
+            self._h_shape = float(self._step[0][OUT_H_S])
+        return self._h_shape
+
+    @property
+    def y(self) -> np.ndarray:
+        if self._y is None:
+            out, layout_out = self._step
+            self._y = out[layout_out.y]
+        return self._y
 
     @property
     def lambda_weights(self) -> np.ndarray:
@@ -238,6 +293,10 @@ class QpResult:
     def h_obstacle(self) -> np.ndarray:
         """h_lambda*_m = |p_lambda*,o| - R_o, (M,) [m], with the radii the QP used."""
         return self.block[:, 6]
+
+    def __repr__(self) -> str:
+        return (f"QpResult(status={self.status!r}, fallback={self.fallback}, "
+                f"u={self.u.tolist()}, slack={self.slack.tolist()})")
 
 
 _NO_POLYGONS = np.zeros(0)
@@ -553,21 +612,20 @@ class CbfQp:
         the certificate, the fallback), on the same floats and decisions as
         the two-call path."""
         layout_out = self._step_out
+        if out[OUT_ACCEPTED]:  # finish_c's accepted answer, and _finish's QpResult of it
+            if out[OUT_LOWER_CHANGED]:
+                self._lower_changed = True
+            self._kernel.nearest_h = out[OUT_NEAREST]
+            self._rows_finite = True
+            self.solves += 1
+            return QpResult.of_step(out, layout_out)
         (h_s, lower_changed, rows_finite, nearest, stage, exitflag, iterations, violation,
-         update_flag, clear) = out[:STEP_OUT_SIZE].tolist()
+         update_flag, clear) = out[:OUT_ACCEPTED].tolist()
         self._kernel.nearest_h = nearest
         self._rows_finite = rows_finite == 1.0
         if lower_changed:
             self._lower_changed = True
         block = out[layout_out.block].reshape(-1, 7)
-        if (exitflag == EXIT_OPTIMAL and stage == STAGE_SOLVED and update_flag == 0.0
-                and violation <= FEASIBILITY_TOL and (clear == 1.0 or self._zoh is None)):
-            # finish_c's accepted answer, and _finish's QpResult of it (no relaxation,
-            # no polygon rows on this path, zoh_scale 1).
-            self.solves += 1
-            return QpResult(out[layout_out.u].reshape(4, 2), out[layout_out.slack], DAQP_STATUS,
-                            False, int(iterations), block, h_s, h_polygon=_NO_POLYGONS,
-                            y=out[layout_out.y])
         if stage != STAGE_SOLVED:
             workspace.restore_first(first)  # nothing was handed to DAQP
             return self._finish(p, block, h_s, None, "non-finite state"

@@ -44,9 +44,7 @@ import numpy as np
 from controllers import rows_compiled as layout
 from controllers.cbf_qp import CbfQp, QpResult
 from controllers.compiled import COMPILED_AVAILABLE
-from controllers.daqp_c import EXIT_OPTIMAL
 from controllers.escape import EscapeGuidance
-from controllers.qp_solvers import FEASIBILITY_TOL
 from controllers.velocity_integral import VelocityIntegral
 
 QP_PENDING, STALL, COMMAND_PENDING, MOVED = 1, 2, 4, 8
@@ -92,9 +90,7 @@ def sample(measured: np.ndarray, velocity: np.ndarray, lag: float, qp_state: np.
     constants = carray(float64_at(qp[Q_CONSTANTS]), NUM_CONSTANTS)
     constants[layout.TARGET_X], constants[layout.TARGET_Y] = state[S_GOAL_X], state[S_GOAL_Y]
     compiled_qp_step(qp_state, qp, daqp, first, out)
-    if not (out[OUT_EXITFLAG] == EXIT_OPTIMAL and out[OUT_STAGE] == STAGE_SOLVED
-            and out[OUT_UPDATE_FLAG] == 0.0 and out[OUT_VIOLATION] <= FEASIBILITY_TOL
-            and (out[OUT_CLEAR] == 1.0 or qp[Q_SAMPLED] == 0)):
+    if out[OUT_ACCEPTED] != 1.0:  # the QP's Python decides what follows
         return code | QP_PENDING
     x = STEP_OUT_SIZE
     ring = carray(float64_at(escape[E_RING]), escape[E_RING_SIZE])
@@ -131,19 +127,13 @@ if COMPILED_AVAILABLE:
         compiled_watch,
     )
     from controllers.qp_step_compiled import (
-        OUT_CLEAR,
-        OUT_EXITFLAG,
-        OUT_STAGE,
-        OUT_UPDATE_FLAG,
-        OUT_VIOLATION,
+        OUT_ACCEPTED,
         Q_A,
         Q_BARRIER_START,
         Q_BARRIER_STOP,
         Q_CONSTANTS,
         Q_NUM_ROWS,
-        Q_SAMPLED,
         Q_UPPER,
-        STAGE_SOLVED,
         STEP_OUT_SIZE,
         compiled_qp_step,
     )

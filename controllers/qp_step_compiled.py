@@ -31,7 +31,8 @@ import math
 import numpy as np
 
 from controllers.compiled import COMPILED_AVAILABLE, jit
-from controllers.daqp_c import update_and_solve_at
+from controllers.daqp_c import EXIT_OPTIMAL, update_and_solve_at
+from controllers.qp_solvers import FEASIBILITY_TOL
 from controllers.rows_compiled import NUM_CONSTANTS, compiled_fill_ring_rows
 
 # Entries of ``out`` (float64, STEP_OUT_SIZE).
@@ -42,7 +43,9 @@ OUT_EXITFLAG, OUT_ITERATIONS, OUT_VIOLATION, OUT_UPDATE_FLAG = range(5, 9)
 OUT_CLEAR = 9
 """1 when every barrier h at the state is at least T max_k |u_k| + e_p for DAQP's
 u: the sampled-data certificate's skip test (CbfQp._certify), 0 otherwise."""
-STEP_OUT_SIZE = 10
+OUT_ACCEPTED = 10
+"""1 when DAQP's answer is taken as it is (:func:`accepted`), 0 otherwise."""
+STEP_OUT_SIZE = 11
 """The scalars at the head of a step's output; x, y and the block follow (:class:`StepOut`)."""
 
 STAGE_BAD_STATE, STAGE_BAD_ROWS, STAGE_SOLVED = 0, 1, 2
@@ -173,12 +176,26 @@ def rows_and_solve(p: np.ndarray, constants: np.ndarray, rows: np.ndarray,
     out[OUT_CLEAR] = 1.0 if nearest >= period * math.sqrt(speed2) + allowance else 0.0
 
 
+def accepted(out: np.ndarray, sampled: bool) -> bool:
+    """Whether the step that wrote ``out`` (:class:`StepOut`) gave an answer
+    CbfQp takes as it is: DAQP solved the rows (stage solved, update taken,
+    exit flag optimal), its x meets every row to FEASIBILITY_TOL (as
+    ``DaqpSolver.finish_c`` accepts it), and it needs no sampled-data
+    certificate (the QP has no sampled-data bounds, ``sampled`` False, or the
+    skip test passed, :data:`OUT_CLEAR`). Any other answer goes on to the rest
+    of ``CbfQp.solve`` (OSQP, the relaxation, the certificate, the fallback)."""
+    return (out[OUT_STAGE] == STAGE_SOLVED and out[OUT_UPDATE_FLAG] == 0.0
+            and out[OUT_EXITFLAG] == EXIT_OPTIMAL and out[OUT_VIOLATION] <= FEASIBILITY_TOL
+            and (out[OUT_CLEAR] == 1.0 or not sampled))
+
+
 def qp_step(p: np.ndarray, context: np.ndarray, daqp: np.ndarray, first: bool,
             out: np.ndarray) -> None:
     """:func:`rows_and_solve` on CbfQp's buffers ``context`` (:func:`step_context`)
     and the DAQP workspace ``daqp`` (``DaqpWorkspace.step_context``), at p
     (4, 2) [m]; then DAQP's x and y (when solved) and the disc block are
-    copied into ``out`` (:class:`StepOut`). Compiled only."""
+    copied into ``out`` (:class:`StepOut`), and :data:`OUT_ACCEPTED` is
+    written (:func:`accepted`). Compiled only."""
     m, M = context[Q_NUM_ROWS], context[Q_NUM_DISCS]
     block = carray(float64_at(context[Q_BLOCK]), (M, 7))
     skip = carray(float64_at(context[Q_SKIP]), 2)
@@ -203,6 +220,7 @@ def qp_step(p: np.ndarray, context: np.ndarray, daqp: np.ndarray, first: bool,
     for i in range(M):
         for j in range(7):
             out[at + 7 * i + j] = block[i, j]
+    out[OUT_ACCEPTED] = 1.0 if compiled_accepted(out, context[Q_SAMPLED] != 0) else 0.0
 
 
 if COMPILED_AVAILABLE and update_and_solve_at is not None and compiled_fill_ring_rows is not None:
@@ -212,7 +230,8 @@ if COMPILED_AVAILABLE and update_and_solve_at is not None and compiled_fill_ring
     from controllers.daqp_c import W_LAM, W_X
 
     rows_and_solve = jit(rows_and_solve)
+    compiled_accepted = jit(accepted)
     compiled_qp_step = jit(qp_step)
 else:
-    compiled_qp_step = None
+    compiled_accepted = compiled_qp_step = None
 """:func:`qp_step` compiled, or None without numba or DAQP's C API."""

@@ -8,6 +8,7 @@ and differentiated numerically along p_dot = u; the rows' u-parts must match.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -17,16 +18,25 @@ import osqp
 import pytest
 
 from controllers import cbf_qp as cbf_qp_module
+from controllers import qp_step_compiled
 from controllers.cbf_qp import DAQP_STATUS, EDGE_RHS_FLUSH, CbfQp, QpParams
 from controllers.daqp_c import row_violation
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
 from controllers.osqp_session import OsqpSession, OsqpSolution
 from controllers.qp_solvers import DaqpSolver, QpSolution
 from controllers.qp_step_compiled import (
+    OUT_ACCEPTED,
+    OUT_CLEAR,
     OUT_EXITFLAG,
     OUT_STAGE,
+    OUT_UPDATE_FLAG,
     OUT_VIOLATION,
+    Q_SAMPLED,
+    STAGE_BAD_ROWS,
+    STAGE_BAD_STATE,
     STAGE_SOLVED,
+    STEP_OUT_SIZE,
+    accepted,
     compiled_qp_step,
 )
 from mjsim.guidance import qp_params
@@ -34,7 +44,7 @@ from mjsim.kinematic import run_kinematic
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario
 
-FEAS_TOL = 1e-6  # [row units] the documented acceptance bound, cbf_qp.FEASIBILITY_TOL
+FEAS_TOL = 1e-6  # [row units] the documented acceptance bound, qp_solvers.FEASIBILITY_TOL
 FD_EPS = 1e-5  # [s] central-difference step along p_dot = u
 DATA = Path(__file__).parent / "data"
 PAPER_SQUARE = np.array([[1.0, 5.0], [1.0, 3.0], [3.0, 3.0], [3.0, 5.0]])
@@ -506,7 +516,8 @@ def daqp_failure(self, A, lower, upper, lower_changed=True) -> QpSolution:
 def on_the_compiled_step(mp: pytest.MonkeyPatch, change) -> None:
     """Run ``change(qp, out)`` after each real compiled step of CbfQp's one-call
     path, on what the step wrote (:class:`controllers.qp_step_compiled.StepOut`),
-    as if DAQP had answered so."""
+    as if DAQP had answered so: the step's acceptance flag is then written
+    again, by the step's own rule (``qp_step_compiled.accepted``)."""
     real_step = cbf_qp_module.compiled_qp_step
     if real_step is None:
         return
@@ -515,6 +526,7 @@ def on_the_compiled_step(mp: pytest.MonkeyPatch, change) -> None:
         real_step(p, context, daqp, first, out)
         if out[OUT_STAGE] == STAGE_SOLVED:
             change(out)
+            out[OUT_ACCEPTED] = float(accepted(out, context[Q_SAMPLED] != 0))
     mp.setattr(cbf_qp_module, "compiled_qp_step", step)
 
 
@@ -538,6 +550,35 @@ def qp_on_path(params: QpParams, fused: bool) -> CbfQp:
         pytest.skip("no compiled QP step here (numba, or DAQP's C API, missing)")
     assert fused or qp._fused_workspace() is None
     return qp
+
+
+def test_the_compiled_steps_acceptance_is_the_two_call_paths(params: QpParams) -> None:
+    """``qp_step_compiled.accepted`` (the OUT_ACCEPTED flag both the QP and the
+    compiled sample read) takes an answer exactly when the two-call path
+    would return it unchanged: rows solved, update taken, and
+    ``DaqpSolver.finish_c`` accepting it, with no certificate to run (the
+    skip test passed, or no sampled-data bounds). Every combination of the
+    deciding entries, near their thresholds; compiled and Python alike."""
+    qp = qp_on_path(params, fused=False)
+    solver, A = qp._primary, qp._A
+    x, y = np.zeros(10), np.zeros(qp.num_rows)
+    out = np.zeros(STEP_OUT_SIZE)
+    rules = [accepted] + ([qp_step_compiled.compiled_accepted]
+                          if compiled_qp_step is not None else [])
+    cases = 0
+    for stage, update, exitflag, violation, clear, sampled in itertools.product(
+            (STAGE_BAD_STATE, STAGE_BAD_ROWS, STAGE_SOLVED), (0, -1), (1, 2, -2),
+            (0.0, FEAS_TOL, np.nextafter(FEAS_TOL, 1.0), np.nan), (0.0, 1.0), (False, True)):
+        out[[OUT_STAGE, OUT_UPDATE_FLAG, OUT_EXITFLAG, OUT_VIOLATION, OUT_CLEAR]] = (
+            stage, update, exitflag, violation, clear)
+        solved = stage == STAGE_SOLVED and update == 0 and solver.finish_c(
+            A, exitflag, 1, violation, update, x, y).x is not None
+        expected = solved and (clear == 1.0 or not sampled)
+        for rule in rules:
+            assert rule(out, sampled) == expected, (stage, update, exitflag, violation, clear,
+                                                    sampled, rule)
+        cases += 1
+    assert cases == 3 * 2 * 3 * 4 * 2 * 2
 
 
 @pytest.mark.parametrize("status_val, status, x", [

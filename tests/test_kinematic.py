@@ -23,7 +23,7 @@ from mjsim.kinematic import run_kinematic
 from mjsim.runlog import RunLog
 from mjsim.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 
-U_TOL = 1e-6  # [m/s] the QP accepts rows (the box among them) violated by cbf_qp.FEASIBILITY_TOL
+U_TOL = 1e-6  # [m/s] the QP accepts rows (the box among them) violated by qp_solvers.FEASIBILITY_TOL
 EDGE_DRIFT_TOL = 1e-4  # [m] the runner projects onto the edge manifold every step
 ARRIVAL_TOL = 0.1  # [m] centroid to target and UAV-target distance to R at the end
 
