@@ -128,7 +128,10 @@ class VelocityIntegral:
         """The common case runs compiled (:func:`_command_inside`)."""
         self.constants = np.array([self._step, self._limit, self._command_limit])
         """(k_I T, z_max [m/s], u_max [m/s]), for a compiled caller of
-        :func:`_command_inside` (:mod:`controllers.guidance_compiled`)."""
+        :func:`_command_inside` (:mod:`controllers.guidance_compiled`): the
+        three floats above, read-only, as they are (an integral's constants
+        never change)."""
+        self.constants.flags.writeable = False
 
     def command(self, u: np.ndarray, u_held: np.ndarray | None,
                 velocity: np.ndarray | None,

@@ -43,11 +43,13 @@ from mjsim.scenario import Scenario
 CVXPY_STRIDE = 10
 """Default: cvxpy is timed on every CVXPY_STRIDE-th state (it is the slow side)."""
 
-QP_ROUNDS = 3
-"""Timed passes over the states, each side (CbfQp, cvxpy) from a fresh
-solver: the reported median is the least of the passes' medians, the pass
-the machine's load disturbed least (load only ever adds time; on this
-shared machine one pass's median moves by up to ~20 %). Every pass's median
+QP_ROUNDS = 5
+"""Timed rounds; each round is one pass over the states by CbfQp, one over
+cvxpy's states by CbfQp and one by cvxpy, each from a fresh solver, so the
+sides' passes alternate through the run. The reported median of each side
+is the least of its passes' medians: load only ever adds time, and on this
+shared machine one pass's median moves by 20-60 % with the load of the
+moment (five passes, as ``timeit``'s default repeat). Every pass's median
 is reported too."""
 
 # Edge right-hand sides below EDGE_RHS_FLUSH are set to 0 in the cvxpy model
@@ -225,8 +227,9 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
 
     Each side first solves ``states[0]`` untimed (OSQP set-up, cvxpy's
     one-off canonicalization), then solves the states in order, warm-started;
-    QP_ROUNDS such passes each, from fresh solvers, of which the least median
-    is reported (:data:`QP_ROUNDS`). The garbage collector is off while timing.
+    QP_ROUNDS rounds of such passes, the sides alternating, each pass from a
+    fresh solver; each side's least median is reported (:data:`QP_ROUNDS`).
+    The garbage collector is off while timing.
 
     Args:
         states: Positions, (T, 4, 2) [m], e.g. ``run_kinematic(...).p``.
@@ -258,19 +261,13 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         try:
-            rounds = [_time_cbf_qp(params, states) for _ in range(QP_ROUNDS)]
-            _, ours_cost, ours_u, ours_fallback = rounds[0]
-            if any(not np.array_equal(r[2], ours_u) for r in rounds[1:]):
-                raise RuntimeError("CbfQp is not deterministic: the timed passes differ")
-            ours_rounds = [float(np.median(r[0])) for r in rounds]
             osqp_times, osqp_cost, osqp_u, osqp_fallback = _time_cbf_qp(params, states,
                                                                         solver="osqp")
-            subset_rounds = [_time_cbf_qp(params, subset) for _ in range(QP_ROUNDS)]
-            ours_subset_cost = subset_rounds[0][1]
-            ours_subset_rounds = [float(np.median(r[0])) for r in subset_rounds]
             rows = CbfQp(params)  # only to check cvxpy's answers, outside the timed region
-            theirs_rounds = []
+            rounds, subset_rounds, theirs_rounds = [], [], []
             for round_ in range(QP_ROUNDS):
+                rounds.append(_time_cbf_qp(params, states))
+                subset_rounds.append(_time_cbf_qp(params, subset))
                 cvx = CvxpyQp(params)
                 cvx.set_state(subset[0])
                 cvx.solve()
@@ -289,11 +286,16 @@ def bench_qp(states: np.ndarray, scenario: Scenario, cvxpy_stride: int = CVXPY_S
                     optimal.append(solution.status == "optimal")
                     infeasible += not violation(rows, p, solution.u,
                                                 solution.slack) <= FEASIBILITY_TOL
-                    ref = ours_subset_cost[k]
+                    ref = subset_rounds[0][1][k]
                     rel_diff.append(abs(solution.objective - ref) / max(abs(ref), 1e-12))
                 if check:
                     checked = (rel_diff, optimal, not_optimal, infeasible)
                 theirs_rounds.append(float(np.median(theirs)))
+            _, ours_cost, ours_u, ours_fallback = rounds[0]
+            if any(not np.array_equal(r[2], ours_u) for r in rounds[1:]):
+                raise RuntimeError("CbfQp is not deterministic: the timed passes differ")
+            ours_rounds = [float(np.median(r[0])) for r in rounds]
+            ours_subset_rounds = [float(np.median(r[0])) for r in subset_rounds]
             rel_diff, optimal, not_optimal, infeasible = checked
         finally:
             if gc_was_enabled:
