@@ -447,7 +447,14 @@ def point_distances(q: np.ndarray, obstacle: ConvexObstacle) -> np.ndarray:
         (...) [m]; negative inside the obstacle.
     """
     q = np.asarray(q, dtype=float)
-    core = _pairs(q.reshape(-1, 1, 2), obstacle.array).core_distance
+    b = obstacle.array
+    if b.shape[0] == 1:  # a disc: _pairs' floats, without its segment machinery
+        # Both of _pairs' candidates are the vertex offset b0 - q (the clamped
+        # projection on a zero-length segment is its end), squared and summed
+        # over the last axis as _point_segment sums it; no separating axes.
+        offset = q.reshape(-1, 2) - b[0]
+        return np.sqrt((offset * offset).sum(-1)).reshape(q.shape[:-1]) - obstacle.radius
+    core = _pairs(q.reshape(-1, 1, 2), b).core_distance
     return core.reshape(q.shape[:-1]) - obstacle.radius
 
 

@@ -79,7 +79,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import nnls
 
-from controllers.cbf_qp import CbfQp, QpResult
+from controllers.cbf_qp import CbfQp
 from controllers.cbf_rows import ClfTargetRows
 from controllers.convex import ConvexObstacle, disc, point_distances
 from controllers.pursuit import (
@@ -102,6 +102,7 @@ from controllers.pursuit import (
     step_context,
     watch,
 )
+from controllers.qp_result import QpResult
 from controllers.route import (
     ClearanceGrid,
     Route,

@@ -42,9 +42,10 @@ from __future__ import annotations
 import numpy as np
 
 from controllers import rows_compiled as layout
-from controllers.cbf_qp import CbfQp, QpResult
+from controllers.cbf_qp import CbfQp
 from controllers.compiled import COMPILED_AVAILABLE
 from controllers.escape import EscapeGuidance
+from controllers.qp_result import QpResult
 from controllers.velocity_integral import VelocityIntegral
 
 QP_PENDING, STALL, COMMAND_PENDING, MOVED = 1, 2, 4, 8

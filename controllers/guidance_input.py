@@ -30,9 +30,9 @@ from typing import Protocol
 
 import numpy as np
 
-from controllers.cbf_qp import QpResult
 from controllers.geometry import project_edges
 from controllers.guidance_compiled import CompiledSample, compiled_lagged
+from controllers.qp_result import QpResult
 from controllers.velocity_integral import VelocityIntegral
 
 FEEDFORWARD_WINDOW = 5

@@ -88,8 +88,44 @@ def obstacle_clearance(points: np.ndarray, obstacles: Sequence[ConvexObstacle]) 
     points = np.asarray(points, dtype=float)
     clearance = np.full(points.shape[:-1], np.inf)
     for obstacle in obstacles:
-        np.minimum(clearance, point_distances(points, obstacle), out=clearance)
+        lower_clearance(clearance, points, obstacle)
     return clearance
+
+
+BOUND_MARGIN = 1e-6
+"""[m] taken off :func:`lower_clearance`'s lower bound before it skips a
+point: many times the rounding of the bound and of the distance at the
+tens of metres of a scenario, so a skipped point's distance is never below
+its clearance."""
+
+
+def lower_clearance(clearance: np.ndarray, points: np.ndarray,
+                    obstacle: ConvexObstacle) -> None:
+    """clearance = min(clearance, point_distances(points, obstacle)) in place,
+    bit for bit, with the distance computed only at the points where it can
+    be the smaller.
+
+    Every point of the obstacle lies within R + r of the core's vertex
+    centroid c (R: the core's largest vertex distance from c, r: the
+    radius), so |q - c| - R - r is a lower bound on q's distance: a point
+    whose bound (less BOUND_MARGIN) is not below its clearance keeps it.
+    Near an obstacle added to a grid of others (a gap wall) that is a small
+    part of the grid.
+
+    Args:
+        clearance: (...) [m], updated.
+        points: (..., 2) [m], the same leading shape.
+    """
+    core = obstacle.array
+    centre = core.mean(axis=0)
+    reach = float(np.sqrt(((core - centre) ** 2).sum(axis=1)).max()) + obstacle.radius
+    offset = points - centre
+    bound = np.sqrt((offset * offset).sum(axis=-1)) - (reach + BOUND_MARGIN)
+    near = bound < clearance
+    if near.all():
+        np.minimum(clearance, point_distances(points, obstacle), out=clearance)
+    elif near.any():
+        clearance[near] = np.minimum(clearance[near], point_distances(points[near], obstacle))
 
 
 def gap_obstacle(a: ConvexObstacle, b: ConvexObstacle) -> ConvexObstacle | None:
@@ -161,7 +197,8 @@ class ClearanceGrid:
         grid = object.__new__(ClearanceGrid)
         grid.__dict__.update(self.__dict__)
         grid.obstacles = self.obstacles + (obstacle,)
-        grid.clearance = np.minimum(self.clearance, point_distances(self.centres, obstacle))
+        grid.clearance = self.clearance.copy()
+        lower_clearance(grid.clearance, self.centres, obstacle)
         return grid
 
     def cell(self, point: np.ndarray) -> tuple[int, int]:

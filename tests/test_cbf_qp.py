@@ -19,11 +19,11 @@ import pytest
 
 from controllers import cbf_qp as cbf_qp_module
 from controllers import qp_step_compiled
-from controllers.cbf_qp import DAQP_STATUS, EDGE_RHS_FLUSH, CbfQp, QpParams
+from controllers.cbf_qp import EDGE_RHS_FLUSH, CbfQp, QpParams
 from controllers.daqp_c import row_violation
 from controllers.geometry import EDGES, lambda_points, signed_distance_to_polygon
 from controllers.osqp_session import OsqpSession, OsqpSolution
-from controllers.qp_solvers import DaqpSolver, QpSolution
+from controllers.qp_solvers import DAQP_STATUS, DaqpSolver, QpSolution
 from controllers.qp_step_compiled import (
     OUT_ACCEPTED,
     OUT_CLEAR,
@@ -982,7 +982,8 @@ def test_one_call_step_is_the_two_call_step_bit_for_bit(which: str, paper_log: R
     """CbfQp's one compiled call (controllers.qp_step_compiled: rows, checks and
     the DAQP step) against its two-call path, step for step on the paper run's
     states, perturbed ones, a NaN state and coincident UAVs (non-finite rows)
-    in between: every field of every result and every counter equal."""
+    in between: every field of every result (read after the last step) and
+    every counter equal."""
     chosen = {"plain": params, "safety": safety_params,
               "sampled": replace(safety_params, sampled_data_period=0.01)}[which]
     one, two = CbfQp(chosen), CbfQp(chosen)
@@ -998,9 +999,13 @@ def test_one_call_step_is_the_two_call_step_bit_for_bit(which: str, paper_log: R
             coincident[1] = coincident[0]
             states += [nan_state, coincident, p + rng.normal(scale=0.05, size=(4, 2))]
     taken = 0
-    for k, p in enumerate(states):
+    results = []
+    for p in states:
         taken += one._fused_workspace() is not None
-        a, b = one.solve(p), two.solve(p)
+        results.append((one.solve(p), two.solve(p)))
+    # Read after every step was taken: a result's fields must not alias the
+    # buffers of later steps (an accepted compiled step's are read lazily).
+    for k, (a, b) in enumerate(results):
         for field_name in ("u", "slack", "y", "lambda_weights", "lambda_points", "h_obstacle",
                            "h_polygon"):
             np.testing.assert_array_equal(getattr(a, field_name), getattr(b, field_name),

@@ -33,6 +33,7 @@ from controllers.convex import (
     PARALLEL_TOL,
     ConvexObstacle,
     PolygonError,
+    _pairs,
     convex_polygon,
     disc,
     point_distances,
@@ -824,6 +825,20 @@ def test_point_distances_against_point_distance() -> None:
     expected = [[point_signed_distance(core, x) - 0.2 for x in row] for row in q]
     np.testing.assert_allclose(got, expected, atol=EXACT_TOL)
     assert (got < 0).any() and (got > 0).any()
+
+
+def test_disc_point_distances_are_the_general_paths_bit_for_bit() -> None:
+    """A disc's point_distances takes a short path; its floats must be those
+    of the general enumeration (_pairs on a one-vertex core), at every scale
+    from 1 mm to tens of metres, centres near and far from the origin."""
+    rng = np.random.default_rng(5)
+    for trial in range(60):
+        centre = rng.normal(scale=10.0, size=2)
+        obstacle = disc(tuple(centre), float(abs(rng.normal())))
+        q = rng.normal(scale=[1e-3, 1.0, 30.0][trial % 3], size=(400, 2)) + centre * (trial % 2)
+        general = _pairs(q.reshape(-1, 1, 2), obstacle.array).core_distance - obstacle.radius
+        np.testing.assert_array_equal(point_distances(q, obstacle), general)
+    assert point_distances(np.zeros((3, 5, 2)), disc((1.0, 0.0), 0.5)).shape == (3, 5)
 
 
 def test_disc_is_a_point_core() -> None:

@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.cbf_qp import CbfQp, QpResult
+from controllers.cbf_qp import CbfQp
+from controllers.qp_result import QpResult
 from mjsim.guidance import qp_params
 from mjsim.physics import PhysicsOptions, run_physics
 from mjsim.scenario import load_scenario

@@ -360,9 +360,9 @@ def test_qp_fallback_in_the_measured_loop_sends_hover_and_holds_the_integral(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """A fallback step's velocity reference is exactly 0 (the documented hover input),
     not 0 + z, and the integral resumes from where it was."""
-    from controllers.cbf_qp import QpResult
     from controllers.guidance_compiled import CompiledSample
     from controllers.guidance_input import GuidanceInput
+    from controllers.qp_result import QpResult
 
     real_solve, real_step, real_compiled = CbfQp.solve, GuidanceInput.step, CompiledSample.step
     sample = {"k": -1}

@@ -15,10 +15,11 @@ import math
 import numpy as np
 import pytest
 
-from controllers.convex import disc
+from controllers.convex import convex_polygon, disc, point_distances
 from controllers.route import (
     ClearanceGrid,
     gap_obstacle,
+    lower_clearance,
     min_inradius,
     obstacle_clearance,
     plan_route,
@@ -173,3 +174,34 @@ def test_gap_wall_sends_the_route_around_the_pair():
     # pass |y| >= 2 + 0.5 - one cell at x = 3.
     assert np.abs(around.points[:, 1]).max() >= 2.4
     assert around.length > 6.5
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pruned_clearance_is_the_full_minimum_bit_for_bit(seed: int) -> None:
+    """obstacle_clearance and ClearanceGrid.adding skip the points an
+    obstacle's bounding disc cannot reach (lower_clearance); the result must
+    be the minimum over every obstacle's point_distances at every point,
+    computed in full, to the last bit: discs and polygons, overlapping,
+    touching the grid's edge and far off it."""
+    rng = np.random.default_rng(seed)
+    obstacles = [disc(tuple(rng.uniform(-5, 5, 2)), float(rng.uniform(0.1, 1.5)))
+                 for _ in range(4)]
+    for _ in range(3):
+        centre = rng.uniform(-6, 6, 2)
+        angles = np.sort(rng.uniform(0, 2 * np.pi, 5))
+        obstacles.append(convex_polygon(centre + rng.uniform(0.3, 2.0)
+                                        * np.c_[np.cos(angles), np.sin(angles)],
+                                        float(rng.uniform(0.0, 0.4))))
+    points = rng.uniform(-9, 9, (70, 60, 2))
+    full = np.full(points.shape[:-1], np.inf)
+    for obstacle in obstacles:
+        full = np.minimum(full, point_distances(points, obstacle))
+    np.testing.assert_array_equal(obstacle_clearance(points, obstacles), full)
+    grid = ClearanceGrid(obstacles[:-1], np.array([[-5.0, -5.0], [5.0, 5.0]]), 0.1, padding=1.0)
+    walled = grid.adding(obstacles[-1])
+    expected = np.minimum(grid.clearance, point_distances(grid.centres, obstacles[-1]))
+    np.testing.assert_array_equal(walled.clearance, expected)
+    assert not np.array_equal(walled.clearance, grid.clearance)  # the new obstacle counts
+    skipped = np.full(points.shape[:-1], -np.inf)  # nothing can be below: nothing is computed
+    lower_clearance(skipped, points, obstacles[0])
+    assert np.all(skipped == -np.inf)
