@@ -8,8 +8,9 @@
   PHYSICS_REPEATS (run, replay) pairs back to back, and once more with the
   replay interleaved period by period (:func:`interleaved_seconds`,
   ``physics_overhead_ratio_interleaved``), which the machine's load swings
-  cannot split. With the compiled flight law (numba) the numpy kernel is measured too
-  (``numpy_kernel_*``), and so is the period loop in Python (one mj_step call
+  cannot split, and once more alternating every INTERLEAVE_CHUNK periods
+  (``physics_overhead_ratio_chunks``). With the compiled flight law (numba)
+  the numpy kernel is measured too (``numpy_kernel_*``), and so is the period loop in Python (one mj_step call
   per physics step, ``python_loop_*``) against the default, a period as one
   mj_step call with the law as MuJoCo's control callback
   (:mod:`mjsim.step_callback`), so all three can be compared in one run.
@@ -44,7 +45,8 @@ PHYSICS_REPEATS = 5
 _COMPARED_KEYS = ("physics_run_wall_s", "bare_step_wall_s", "physics_overhead_ratio",
                   "physics_overhead_us_per_step", "real_time_factor",
                   "bare_step_real_time_factor", "real_time_factor_vs_bare",
-                  "physics_overhead_ratio_interleaved", "qp_failures")
+                  "physics_overhead_ratio_interleaved", "physics_overhead_ratio_chunks",
+                  "qp_failures")
 """The physics keys reported again for the other kernel and period loop."""
 
 
@@ -70,15 +72,19 @@ def replay_seconds(scenario: Scenario, ctrl: np.ndarray) -> tuple[float, np.ndar
     return time.perf_counter() - start, data.qpos.copy()
 
 
-def interleaved_seconds(scenario: Scenario, options: PhysicsOptions, ctrl: np.ndarray
-                        ) -> tuple[RunLog, float, np.ndarray]:
-    """The closed-loop run and the bare replay of its rotor commands, period by
-    period: after each control period of the run, the same period's physics
-    steps are replayed on a second plant (as :func:`replay_seconds` does),
-    timed apart (``run_physics``'s ``period_hook``). Both then run through
-    the same moments of the machine's load, which on a shared machine moves
-    the run's and the replay's wall times by tens of percent from one second
-    to the next.
+def interleaved_seconds(scenario: Scenario, options: PhysicsOptions, ctrl: np.ndarray,
+                        chunk: int = 1) -> tuple[RunLog, float, np.ndarray]:
+    """The closed-loop run and the bare replay of its rotor commands, in
+    alternation: after every ``chunk`` control periods of the run, the same
+    periods' physics steps are replayed on a second plant (as
+    :func:`replay_seconds` does), timed apart (``run_physics``'s
+    ``period_hook``). Both then run through the same moments of the
+    machine's load, which on a shared machine moves the run's and the
+    replay's wall times by tens of percent from one second to the next.
+    With ``chunk`` = 1 the two alternate every period, and each runs on the
+    caches the other has just filled; :data:`INTERLEAVE_CHUNK` periods are
+    long enough for each side to run on its own and short enough for the
+    load's swings (seconds) to fall on both.
 
     Returns:
         (the run's log, whose ``wall_time_s`` leaves the replay out; the
@@ -89,9 +95,14 @@ def interleaved_seconds(scenario: Scenario, options: PhysicsOptions, ctrl: np.nd
     ctrl_buffer = data.ctrl
     substeps = scenario.control_substeps
     bare = [0.0]
+    replayed = [0]  # periods replayed so far
+    periods = len(ctrl) // substeps
 
     def replay(k: int) -> None:
-        rows = ctrl[k * substeps:(k + 1) * substeps]
+        if (k + 1) % chunk and k + 1 < periods:
+            return
+        rows = ctrl[replayed[0] * substeps:(k + 1) * substeps]
+        replayed[0] = k + 1
         start = time.perf_counter()
         for row in rows:
             ctrl_buffer[:] = row
@@ -100,6 +111,11 @@ def interleaved_seconds(scenario: Scenario, options: PhysicsOptions, ctrl: np.nd
 
     log = run_physics(scenario, options, period_hook=replay)
     return log, bare[0], data.qpos.copy()
+
+
+INTERLEAVE_CHUNK = 100
+"""Control periods between the alternations of :func:`interleaved_seconds`'s
+chunked measure (1 s simulated, about a third of a second of wall here)."""
 
 
 def physics_bench(scenario: Scenario, flight_kernel: str,
@@ -132,9 +148,12 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
     ratios = [run / bare for run, bare in zip(runs, bares)]
     run_median = float(np.median(runs))
     interleaved, interleaved_bare, final_qpos = interleaved_seconds(scenario, options, ctrl)
-    if not np.array_equal(interleaved.p, recorded.p):
-        raise RuntimeError("physics run is not deterministic: replay would not match")
-    diffs.append(float(np.max(np.abs(final_qpos - recorded.extra["final_qpos"]))))
+    chunked, chunked_bare, chunked_qpos = interleaved_seconds(scenario, options, ctrl,
+                                                              chunk=INTERLEAVE_CHUNK)
+    for log, qpos in ((interleaved, final_qpos), (chunked, chunked_qpos)):
+        if not np.array_equal(log.p, recorded.p):
+            raise RuntimeError("physics run is not deterministic: replay would not match")
+        diffs.append(float(np.max(np.abs(qpos - recorded.extra["final_qpos"]))))
     return {
         "flight_kernel": flight_kernel_build(flight_kernel),
         "period_loop": resolve_period_loop(period_loop, resolve_flight_kernel(flight_kernel),
@@ -152,6 +171,8 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
         "physics_overhead_ratio_interleaved": interleaved.wall_time_s / interleaved_bare,
         "interleaved_run_wall_s": interleaved.wall_time_s,
         "interleaved_bare_wall_s": interleaved_bare,
+        "physics_overhead_ratio_chunks": chunked.wall_time_s / chunked_bare,
+        "interleave_chunk_periods": INTERLEAVE_CHUNK,
         "real_time_factor": float(recorded.t[-1]) / run_median,
         "bare_step_real_time_factor": float(recorded.t[-1]) / float(np.median(bares)),
         # The pairs' median of RTF / bare RTF (= bare / run of each pair): the

@@ -30,11 +30,33 @@ def test_physics_bench_replays_the_run_exactly_and_reports_its_samples(kernel: s
     assert result["physics_overhead_ratio"] == float(np.median(np.divide(runs, bares)))
     assert result["physics_overhead_ratio_interleaved"] == (
         result["interleaved_run_wall_s"] / result["interleaved_bare_wall_s"])
+    assert result["physics_overhead_ratio_chunks"] > 0
     assert result["real_time_factor"] == pytest.approx(0.3 / result["physics_run_wall_s"])
     assert result["bare_step_real_time_factor"] == pytest.approx(0.3 / result["bare_step_wall_s"])
     assert result["real_time_factor_vs_bare"] == float(np.median(np.divide(bares, runs)))
     assert result["qp_failures"] == 0
     assert result["physics_qp_solves"] == 31
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 100])
+def test_interleaved_replay_replays_every_step_once_in_chunks(chunk: int) -> None:
+    """interleaved_seconds alternates run and replay every ``chunk`` periods
+    (30 periods: whole chunks and a short last one, or one chunk of all);
+    the replay must end on the recorded run's exact state, which it reaches
+    only by taking every recorded step once, in order."""
+    from dataclasses import replace
+
+    from mjsim.bench import interleaved_seconds
+    from mjsim.physics import PhysicsOptions, run_physics
+
+    scenario = load_scenario().with_overrides(**{"sim.duration": 0.3})
+    options = PhysicsOptions(record_state=False)
+    recorded = run_physics(scenario, replace(options, record_ctrl=True))
+    log, bare, final_qpos = interleaved_seconds(scenario, options, recorded.extra["ctrl"],
+                                                chunk=chunk)
+    np.testing.assert_array_equal(final_qpos, recorded.extra["final_qpos"])
+    np.testing.assert_array_equal(log.p, recorded.p)
+    assert bare > 0
 
 
 def test_period_hook_runs_after_each_period_and_leaves_the_run_unchanged() -> None:
