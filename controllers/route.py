@@ -292,32 +292,64 @@ def _clearance_bound(grid: ClearanceGrid, points: np.ndarray) -> np.ndarray:
     return grid.clearance[ij[:, 0], ij[:, 1]] - np.linalg.norm(points - centres, axis=1)
 
 
-def _segment_clearance(grid: ClearanceGrid, a: np.ndarray, b: np.ndarray) -> float:
-    """A lower bound on the least obstacle clearance along the segment a-b [m]
-    (:func:`_clearance_bound` at samples s / 4 apart, minus s / 8)."""
-    n = max(2, int(math.ceil(float(np.linalg.norm(b - a)) / (0.25 * grid.resolution))) + 1)
-    samples = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-    return float(np.min(_clearance_bound(grid, samples))) - 0.125 * grid.resolution
+SHORTCUT_CHUNK = 16
+"""Candidate segments :func:`_shortcut` checks in one pass (the greedy's
+decisions are those of checking them one by one)."""
+
+
+def _segment_clearances(grid: ClearanceGrid, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """A lower bound on the least obstacle clearance along each segment
+    starts[k]-ends[k] ((K, 2) each) [m]: :func:`_clearance_bound` at samples
+    s / 4 apart (n = ceil(length / (s / 4)) + 1 of them, at least 2), minus
+    s / 8. The samples of every segment go through one call; each one's
+    floats are those of taking the segment alone."""
+    deltas = ends - starts
+    spacing = 0.25 * grid.resolution
+    counts = [max(2, int(math.ceil(float(np.linalg.norm(d)) / spacing)) + 1) for d in deltas]
+    fractions = np.concatenate([_unit_steps(n) for n in counts])
+    segment = np.repeat(np.arange(len(counts)), counts)
+    samples = starts[segment] + fractions[:, None] * deltas[segment]
+    offsets = np.cumsum([0] + counts[:-1])
+    return np.minimum.reduceat(_clearance_bound(grid, samples), offsets) - 0.125 * grid.resolution
+
+
+_UNIT_STEPS: dict[int, np.ndarray] = {}
+
+
+def _unit_steps(n: int) -> np.ndarray:
+    """np.linspace(0, 1, n), made once per n."""
+    steps = _UNIT_STEPS.get(n)
+    if steps is None:
+        steps = _UNIT_STEPS[n] = np.linspace(0.0, 1.0, n)
+    return steps
 
 
 def _shortcut(grid: ClearanceGrid, cells: np.ndarray, preferred_clearance: float) -> Route:
     """Line-of-sight shortening of a chain of points: from each kept point,
     go to the last later point up to which every straight segment is at
     least as wide as the chain it replaces (capped at c_pref), to within one
-    cell side (both widths are grid bounds, each up to s / sqrt(2) low)."""
-    chain_clearance = _clearance_bound(grid, cells)
+    cell side (both widths are grid bounds, each up to s / sqrt(2) low).
+    The candidates from a kept point are checked SHORTCUT_CHUNK at a time."""
+    chain_clearance = _clearance_bound(grid, cells).tolist()
+    count = len(cells)
     kept, i = [0], 0
-    while i < len(cells) - 1:
+    while i < count - 1:
         j = i + 1
-        while j + 1 < len(cells):
-            needed = min(float(np.min(chain_clearance[i:j + 2])),
-                         preferred_clearance) - grid.resolution
-            if _segment_clearance(grid, cells[i], cells[j + 1]) < needed:
-                break
-            j += 1
+        narrowest = min(chain_clearance[i], chain_clearance[i + 1])
+        blocked = False
+        while j + 1 < count and not blocked:
+            stop = min(count, j + 1 + SHORTCUT_CHUNK)
+            widths = _segment_clearances(grid, np.broadcast_to(cells[i], (stop - j - 1, 2)),
+                                         cells[j + 1:stop]).tolist()
+            for width in widths:  # the segment i -> j + 1, replacing the chain i .. j + 1
+                narrowest = min(narrowest, chain_clearance[j + 1])
+                if width < min(narrowest, preferred_clearance) - grid.resolution:
+                    blocked = True
+                    break
+                j += 1
         kept.append(j)
         i = j
     points = cells[kept]
-    clearance = min(_segment_clearance(grid, points[k], points[k + 1])
-                    for k in range(len(points) - 1)) if len(points) > 1 else math.inf
+    clearance = (float(np.min(_segment_clearances(grid, points[:-1], points[1:])))
+                 if len(points) > 1 else math.inf)
     return Route(points=points, clearance=clearance)

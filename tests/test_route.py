@@ -15,6 +15,7 @@ import math
 import numpy as np
 import pytest
 
+from controllers import route
 from controllers.convex import convex_polygon, disc, point_distances
 from controllers.route import (
     ClearanceGrid,
@@ -205,3 +206,46 @@ def test_pruned_clearance_is_the_full_minimum_bit_for_bit(seed: int) -> None:
     skipped = np.full(points.shape[:-1], -np.inf)  # nothing can be below: nothing is computed
     lower_clearance(skipped, points, obstacles[0])
     assert np.all(skipped == -np.inf)
+
+
+def _shortcut_one_by_one(grid: ClearanceGrid, cells: np.ndarray, preferred: float):
+    """route._shortcut's specification, checking one candidate segment at a
+    time: each segment's bound from its own samples, s / 4 apart."""
+    def segment(a, b):
+        n = max(2, int(math.ceil(float(np.linalg.norm(b - a)) / (0.25 * grid.resolution))) + 1)
+        samples = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+        return float(np.min(route._clearance_bound(grid, samples))) - 0.125 * grid.resolution
+
+    chain = route._clearance_bound(grid, cells)
+    kept, i = [0], 0
+    while i < len(cells) - 1:
+        j = i + 1
+        while j + 1 < len(cells):
+            needed = min(float(np.min(chain[i:j + 2])), preferred) - grid.resolution
+            if segment(cells[i], cells[j + 1]) < needed:
+                break
+            j += 1
+        kept.append(j)
+        i = j
+    points = cells[kept]
+    return points, min(segment(points[k], points[k + 1]) for k in range(len(points) - 1))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_shortcut_checks_in_chunks_what_one_by_one_would(seed: int) -> None:
+    """The line-of-sight shortening checks up to SHORTCUT_CHUNK segments in
+    one pass; the kept points and the route's clearance must be those of
+    checking each segment alone, bit for bit, on wandering chains through an
+    obstacle field (long runs of clear sight and early blocks alike)."""
+    rng = np.random.default_rng(100 + seed)
+    obstacles = [disc(tuple(rng.uniform(-4, 4, 2)), float(rng.uniform(0.2, 1.0)))
+                 for _ in range(5)]
+    grid = ClearanceGrid(obstacles, np.array([[-5.0, -5.0], [5.0, 5.0]]), 0.1, padding=1.0)
+    steps = rng.normal(scale=0.15, size=(int(rng.integers(20, 90)), 2)) + rng.normal(scale=0.1,
+                                                                                   size=2)
+    cells = np.cumsum(steps, axis=0) + rng.uniform(-3, 3, 2)
+    kept_points, clearance = _shortcut_one_by_one(grid, cells, 0.8)
+    got = route._shortcut(grid, cells, 0.8)
+    np.testing.assert_array_equal(got.points, kept_points)
+    assert got.clearance == clearance
+    assert 2 <= len(got.points) <= len(cells)
