@@ -10,10 +10,35 @@ about 0.5 us, and a controller needs only u.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from controllers.qp_solvers import DAQP_STATUS
 from controllers.qp_step_compiled import OUT_H_S, OUT_ITERATIONS, StepOut
+
+
+class _FromStep:
+    """A field of :class:`QpResult` kept in the slot of its name with a
+    leading underscore; None there means "not read yet", and ``read(out,
+    layout)`` then reads it from the step's output (:meth:`QpResult.of_step`)."""
+
+    __slots__ = ("read", "slot")
+
+    def __init__(self, read: Callable[[np.ndarray, StepOut], object]) -> None:
+        self.read = read
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.slot = owner.__dict__["_" + name]  # the slot's member descriptor
+
+    def __get__(self, result: QpResult | None, owner: type | None = None) -> object:
+        if result is None:
+            return self
+        value = self.slot.__get__(result)
+        if value is None:
+            value = self.read(*result._step)
+            self.slot.__set__(result, value)
+        return value
 
 
 class QpResult:
@@ -75,38 +100,11 @@ class QpResult:
         result._step = (out, layout_out)
         return result
 
-    @property
-    def slack(self) -> np.ndarray:
-        if self._slack is None:
-            out, layout_out = self._step
-            self._slack = out[layout_out.slack]
-        return self._slack
-
-    @property
-    def iterations(self) -> int:
-        if self._iterations is None:
-            self._iterations = int(self._step[0][OUT_ITERATIONS])
-        return self._iterations
-
-    @property
-    def block(self) -> np.ndarray:
-        if self._block is None:
-            out, layout_out = self._step
-            self._block = out[layout_out.block].reshape(-1, 7)
-        return self._block
-
-    @property
-    def h_shape(self) -> float:
-        if self._h_shape is None:
-            self._h_shape = float(self._step[0][OUT_H_S])
-        return self._h_shape
-
-    @property
-    def y(self) -> np.ndarray:
-        if self._y is None:
-            out, layout_out = self._step
-            self._y = out[layout_out.y]
-        return self._y
+    slack = _FromStep(lambda out, layout_out: out[layout_out.slack])
+    iterations = _FromStep(lambda out, layout_out: int(out[OUT_ITERATIONS]))
+    block = _FromStep(lambda out, layout_out: out[layout_out.block].reshape(-1, 7))
+    h_shape = _FromStep(lambda out, layout_out: float(out[OUT_H_S]))
+    y = _FromStep(lambda out, layout_out: out[layout_out.y])
 
     @property
     def lambda_weights(self) -> np.ndarray:
