@@ -491,7 +491,7 @@ class CbfQp:
         the certificate, the fallback), on the same floats and decisions as
         the two-call path."""
         layout_out = self._step_out
-        if out[OUT_ACCEPTED]:  # finish_c's accepted answer, and _finish's QpResult of it
+        if out[OUT_ACCEPTED] == 1.0:  # finish_c's accepted answer, and _finish's QpResult of it
             if out[OUT_LOWER_CHANGED]:
                 self._lower_changed = True
             self._kernel.nearest_h = out[OUT_NEAREST]

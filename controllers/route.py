@@ -95,8 +95,8 @@ def obstacle_clearance(points: np.ndarray, obstacles: Sequence[ConvexObstacle]) 
 BOUND_MARGIN = 1e-6
 """[m] taken off :func:`lower_clearance`'s lower bound before it skips a
 point: many times the rounding of the bound and of the distance at the
-tens of metres of a scenario, so a skipped point's distance is never below
-its clearance."""
+tens of metres of a scenario (it would stop covering them near 1e9 m), so a
+skipped point's distance is never below its clearance."""
 
 
 def lower_clearance(clearance: np.ndarray, points: np.ndarray,
@@ -121,7 +121,7 @@ def lower_clearance(clearance: np.ndarray, points: np.ndarray,
     reach = float(np.sqrt(((core - centre) ** 2).sum(axis=1)).max()) + obstacle.radius
     offset = points - centre
     bound = np.sqrt((offset * offset).sum(axis=-1)) - (reach + BOUND_MARGIN)
-    near = bound < clearance
+    near = ~(bound >= clearance)  # a NaN point is computed (and gets NaN, as in full)
     if near.all():
         np.minimum(clearance, point_distances(points, obstacle), out=clearance)
     elif near.any():

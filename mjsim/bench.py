@@ -90,6 +90,8 @@ def interleaved_seconds(scenario: Scenario, options: PhysicsOptions, ctrl: np.nd
         (the run's log, whose ``wall_time_s`` leaves the replay out; the
         replay's seconds; the replay's final qpos).
     """
+    if chunk < 1:
+        raise ValueError(f"interleaved_seconds: chunk must be >= 1 period, got {chunk!r}")
     plant = Plant(scenario, scenario.payload.mass)
     model, data = plant.model, plant.data
     ctrl_buffer = data.ctrl

@@ -206,6 +206,10 @@ def test_pruned_clearance_is_the_full_minimum_bit_for_bit(seed: int) -> None:
     skipped = np.full(points.shape[:-1], -np.inf)  # nothing can be below: nothing is computed
     lower_clearance(skipped, points, obstacles[0])
     assert np.all(skipped == -np.inf)
+    odd = np.array([[np.nan, 0.0], [0.0, 0.0]])  # a NaN point is not skipped
+    clearance = np.array([1.0, 1.0])
+    lower_clearance(clearance, odd, disc((50.0, 50.0), 0.5))
+    assert np.isnan(clearance[0]) and clearance[1] == 1.0
 
 
 def _shortcut_one_by_one(grid: ClearanceGrid, cells: np.ndarray, preferred: float):
