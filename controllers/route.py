@@ -306,22 +306,11 @@ def _segment_clearances(grid: ClearanceGrid, starts: np.ndarray, ends: np.ndarra
     deltas = ends - starts
     spacing = 0.25 * grid.resolution
     counts = [max(2, int(math.ceil(float(np.linalg.norm(d)) / spacing)) + 1) for d in deltas]
-    fractions = np.concatenate([_unit_steps(n) for n in counts])
+    fractions = np.concatenate([np.linspace(0.0, 1.0, n) for n in counts])
     segment = np.repeat(np.arange(len(counts)), counts)
     samples = starts[segment] + fractions[:, None] * deltas[segment]
     offsets = np.cumsum([0] + counts[:-1])
     return np.minimum.reduceat(_clearance_bound(grid, samples), offsets) - 0.125 * grid.resolution
-
-
-_UNIT_STEPS: dict[int, np.ndarray] = {}
-
-
-def _unit_steps(n: int) -> np.ndarray:
-    """np.linspace(0, 1, n), made once per n."""
-    steps = _UNIT_STEPS.get(n)
-    if steps is None:
-        steps = _UNIT_STEPS[n] = np.linspace(0.0, 1.0, n)
-    return steps
 
 
 def _shortcut(grid: ClearanceGrid, cells: np.ndarray, preferred_clearance: float) -> Route:
