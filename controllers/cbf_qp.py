@@ -477,6 +477,30 @@ class CbfQp:
             return None
         return workspace, workspace.take_first(), np.empty(self._step_out.size)
 
+    def fused_ready(self) -> DaqpWorkspace | None:
+        """The DAQP workspace when the next step can be a compiled call that
+        is not the workspace's first since set-up (compiled code that takes
+        many steps passes ``first`` = False, :mod:`mjsim.fused_sample`), else None."""
+        workspace = self._fused_workspace()
+        return None if workspace is None or workspace.first else workspace
+
+    @property
+    def step_out(self) -> StepOut:
+        """Where the compiled step writes in its output array."""
+        return self._step_out
+
+    def took_fused_steps(self, count: int, lower_changed: bool, nearest_h: float) -> None:
+        """Account for ``count`` >= 1 accepted compiled steps whose results
+        were logged without :meth:`finish_fused` (:mod:`mjsim.fused_sample`):
+        what its accepted branch does for each of them, in sum
+        (``lower_changed``: whether any step changed the lower bounds;
+        ``nearest_h``: the last step's nearest barrier value)."""
+        if lower_changed:
+            self._lower_changed = True
+        self._kernel.nearest_h = nearest_h
+        self._rows_finite = True
+        self.solves += count
+
     @property
     def step_context(self) -> np.ndarray | None:
         """The compiled step's context of this QP's buffers (None when it takes none)."""

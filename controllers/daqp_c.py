@@ -351,6 +351,11 @@ class DaqpWorkspace:
             self.release()
             raise LayoutError("DAQPWorkspace fields are not where DAQP 0.11 keeps them")
 
+    @property
+    def first(self) -> bool:
+        """Whether the next step is the first after set-up (not cleared here)."""
+        return self._first
+
     def take_first(self) -> bool:
         """Whether the next step is the first after set-up (it skips the LDP
         update); the flag is then cleared, as :meth:`solve` clears it."""

@@ -471,6 +471,11 @@ class EscapeGuidance:
         state = self._pursuit
         self._flown.append((float(state[S_FLOWN_X]), float(state[S_FLOWN_Y])))
 
+    def flown_through(self, points: np.ndarray) -> None:
+        """Add flown points (K, 2) [m], in order, as :meth:`flown_to` adds one
+        (for the steps a compiled caller took in a row, :mod:`mjsim.fused_sample`)."""
+        self._flown.extend((float(x), float(y)) for x, y in points)
+
     def set_goal(self) -> None:
         """:attr:`goal` and the CLF row's target from the step's carrot."""
         self.goal = (float(self._pursuit[S_GOAL_X]), float(self._pursuit[S_GOAL_Y]))

@@ -293,6 +293,12 @@ class CompiledFlightKernel:
         compiled_flight_law(np.zeros(13 * n), np.zeros(13 * n), index, self._reference,
                             self._constants, np.zeros((n, 4)))
 
+    @property
+    def weight(self) -> float:
+        """m_ff g [N], the weight term of :func:`hold_reference` (for compiled
+        callers that hold references themselves, :mod:`mjsim.fused_sample`)."""
+        return self._weight
+
     def set_reference(self, v_ref: np.ndarray, z_ref: np.ndarray,
                       a_ref: np.ndarray | None = None) -> None:
         """Hold new references until the next call: v_ref (N, 2) [m/s], z_ref

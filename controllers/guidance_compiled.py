@@ -44,6 +44,7 @@ import numpy as np
 from controllers import rows_compiled as layout
 from controllers.cbf_qp import CbfQp
 from controllers.compiled import COMPILED_AVAILABLE
+from controllers.daqp_c import DaqpWorkspace
 from controllers.escape import EscapeGuidance
 from controllers.qp_result import QpResult
 from controllers.velocity_integral import VelocityIntegral
@@ -193,6 +194,15 @@ class CompiledSample:
         code = compiled_sample(measured, velocity, self.lag, qp_state, guide.step_context,
                                qp.step_context, workspace.step_context, first, out,
                                self.integral.value, self.integral.constants, u_held, command)
+        return self.finish(code, qp_state, out, first, workspace, time, command)
+
+    def finish(self, code: int, qp_state: np.ndarray, out: np.ndarray, first: bool,
+               workspace: DaqpWorkspace, time: float, command: np.ndarray
+               ) -> tuple[QpResult, np.ndarray | None]:
+        """What follows :func:`sample`'s call that returned ``code``, in the
+        layers' Python (arguments as that call's; ``out`` is kept by the
+        result): :meth:`step`'s answer."""
+        guide, qp = self.guide, self.qp
         if code & MOVED:
             guide.flown_to()
         guide.set_goal()
@@ -203,3 +213,20 @@ class CompiledSample:
         if code & STALL:
             guide.stalled(qp_state, time, result)
         return result, None if code & COMMAND_PENDING else command
+
+    def ready(self) -> DaqpWorkspace | None:
+        """The QP's DAQP workspace when a compiled caller may take the next
+        samples as :func:`sample` calls with ``first`` = False (every layer
+        can, and the workspace has had its first step), else None."""
+        return self.qp.fused_ready() if self.guide.compiled_ready() else None
+
+    def took(self, count: int, lower_changed: bool, nearest_h: float,
+             flown: np.ndarray) -> None:
+        """Bring the layers up to date after ``count`` >= 1 samples that a
+        compiled caller took in a row, each with a clean code (0 or MOVED),
+        and logged itself (:mod:`mjsim.fused_sample`): the QP's accounting
+        (:meth:`CbfQp.took_fused_steps`), the flown points (K, 2) [m] of the
+        samples that MOVED, in order, and the goal of the last one."""
+        self.qp.took_fused_steps(count, lower_changed, nearest_h)
+        self.guide.flown_through(flown)
+        self.guide.set_goal()

@@ -30,6 +30,7 @@ from typing import Protocol
 
 import numpy as np
 
+from controllers.daqp_c import DaqpWorkspace
 from controllers.geometry import project_edges
 from controllers.guidance_compiled import CompiledSample, compiled_lagged
 from controllers.qp_result import QpResult
@@ -97,10 +98,7 @@ class GuidanceInput:
         if self._compiled is not None and not first:
             taken = self._compiled.step(measured, velocity, time, u_held)
             if taken is not None:
-                result, command = taken
-                self._u = result.u
-                return result, (command if command is not None
-                                else self._command(result, u_held, velocity))
+                return self._taken(taken, u_held, velocity)
         if self.use_reference:
             if not first:  # p_dot = u for the reference, pulled toward the plant
                 self.reference = project_edges(
@@ -127,6 +125,41 @@ class GuidanceInput:
             feedforward = (history[-1] - history[0]) / (window * self.period) if window else u
             return result, feedforward + self.tracking * (self.reference - measured)
         return result, self._command(result, None if first else u_held, velocity)
+
+    @property
+    def compiled_sample(self) -> CompiledSample | None:
+        """The measured step as one compiled call, or None where a layer cannot take part."""
+        return self._compiled
+
+    @property
+    def held(self) -> np.ndarray:
+        """The input held over the period that just ended, (4, 2) [m/s]."""
+        return self._u
+
+    def took_compiled(self, u_last: np.ndarray) -> None:
+        """Samples after the first were taken by a compiled caller
+        (:mod:`mjsim.fused_sample`); the last one's QP input was ``u_last`` (4, 2) [m/s]."""
+        self._first = False
+        self._u = u_last
+
+    def finish_compiled(self, code: int, qp_state: np.ndarray, out: np.ndarray,
+                        workspace: DaqpWorkspace, command: np.ndarray, velocity: np.ndarray,
+                        time: float) -> tuple[QpResult, np.ndarray]:
+        """:meth:`step` for a sample whose compiled call (``first`` = False,
+        after the input :attr:`held`) a compiled caller made and that returned
+        ``code``, with that call's ``qp_state``, ``out`` (kept by the result)
+        and ``command`` buffers (:meth:`CompiledSample.finish`)."""
+        u_held = self._u
+        taken = self._compiled.finish(code, qp_state, out, False, workspace, time, command)
+        return self._taken(taken, u_held, velocity)
+
+    def _taken(self, taken: tuple[QpResult, np.ndarray | None], u_held: np.ndarray,
+               velocity: np.ndarray) -> tuple[QpResult, np.ndarray]:
+        """The compiled step's (result, command or None) as :meth:`step` returns it."""
+        result, command = taken
+        self._u = result.u
+        return result, (command if command is not None
+                        else self._command(result, u_held, velocity))
 
     def _command(self, result: QpResult, u_held: np.ndarray | None,
                  velocity: np.ndarray) -> np.ndarray:

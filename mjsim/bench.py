@@ -10,10 +10,13 @@
   ``physics_overhead_ratio_interleaved``), which the machine's load swings
   cannot split, and once more alternating every INTERLEAVE_CHUNK periods
   (``physics_overhead_ratio_chunks``). With the compiled flight law (numba)
-  the numpy kernel is measured too (``numpy_kernel_*``), and so is the period loop in Python (one mj_step call
-  per physics step, ``python_loop_*``) against the default, a period as one
-  mj_step call with the law as MuJoCo's control callback
-  (:mod:`mjsim.step_callback`), so all three can be compared in one run.
+  the numpy kernel is measured too (``numpy_kernel_*``), and so are the
+  period loop in Python (one mj_step call per physics step,
+  ``python_loop_*``) and the callback loop (a period as one mj_step call with
+  the law as MuJoCo's control callback, :mod:`mjsim.step_callback`, the
+  samples in Python, ``callback_loop_*``) against the default, the callback
+  loop whose clean samples are one compiled call each
+  (:mod:`mjsim.fused_sample`), so all four can be compared in one run.
 * How many QP steps the primary solver (DAQP) left to OSQP
   (``*_qp_osqp_fallbacks`` of ``*_qp_solves``), in the kinematic run and the
   recorded physics run.
@@ -192,9 +195,10 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True,
     """Write ``out/bench.json`` and print it.
 
     The physics keys are those of ``flight_kernel`` (by default the one
-    ``mjsim fly`` uses). When that is the compiled law, the numpy kernel and
-    the compiled law in the Python period loop are measured too, in the same
-    process, under ``numpy_kernel_*`` and ``python_loop_*`` keys.
+    ``mjsim fly`` uses). When that is the compiled law, the numpy kernel, the
+    compiled law in the Python period loop and the callback loop without the
+    fused samples are measured too, in the same process, under
+    ``numpy_kernel_*``, ``python_loop_*`` and ``callback_loop_*`` keys.
     """
     start = time.perf_counter()
     kinematic_qp = CbfQp(qp_params(scenario, with_safety=False))
@@ -207,7 +211,8 @@ def run_bench(scenario: Scenario, out: Path, physics: bool = True,
     if physics:
         results.update(physics_bench(scenario, flight_kernel))
         if resolve_flight_kernel(flight_kernel) == "compiled":
-            for prefix, kernel, loop in (("python_loop", flight_kernel, "python"),
+            for prefix, kernel, loop in (("callback_loop", flight_kernel, "callback"),
+                                         ("python_loop", flight_kernel, "python"),
                                          ("numpy_kernel", "numpy", "auto")):
                 other = physics_bench(scenario, kernel, loop)
                 results.update({f"{prefix}_{key}": other[key] for key in _COMPARED_KEYS})

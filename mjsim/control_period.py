@@ -24,7 +24,10 @@ the same compiled step called once from Python before ``mj_step2``
 (:class:`mjsim.step_callback.PeriodCallback`; the run must hold the callback
 installed, :func:`mjsim.step_callback.installed`). It does the same work per
 step in compiled code, ctrl log included, with the same results bit for bit
-(tests/test_control_period.py).
+(tests/test_control_period.py). With the ``"fused"`` loop
+(:mod:`mjsim.fused_sample`) the runner starts most periods from compiled code
+instead, on the same callback context, and this class takes the periods of
+the samples that go through Python.
 """
 
 from __future__ import annotations
@@ -38,34 +41,40 @@ from controllers.flight_compiled import FlightLawArguments
 from mjsim.disturbance import Air, Sensors
 from mjsim.step_callback import PeriodCallback, callback_unsupported
 
-PERIOD_LOOPS = ("auto", "python", "callback")
+PERIOD_LOOPS = ("auto", "python", "callback", "fused")
 """How a period's steps run: "python" (a loop of mj_step calls), "callback"
-(one mj_step call, the compiled law as the control callback) or "auto"
-("callback" where it can run, else "python")."""
+(one mj_step call, the compiled law as the control callback), "fused" (the
+callback, and each control sample that needs no Python taken with its
+period's first step in one compiled call, :mod:`mjsim.fused_sample`) or
+"auto" ("fused" where the callback can run, else "python")."""
 
 
 def resolve_period_loop(name: str, flight_kernel: str, disturbed: bool) -> str:
-    """``"python"`` or ``"callback"`` for a name of :data:`PERIOD_LOOPS`, given
-    the resolved flight kernel (``"numpy"``/``"compiled"``) and whether
-    ``[disturbance]`` air or sensing hooks run at every step.
+    """``"python"``, ``"callback"`` or ``"fused"`` for a name of
+    :data:`PERIOD_LOOPS`, given the resolved flight kernel
+    (``"numpy"``/``"compiled"``) and whether ``[disturbance]`` air or sensing
+    hooks run at every step.
 
     Raises:
-        ValueError: for an unknown name, or ``"callback"`` where it cannot run.
+        ValueError: for an unknown name, or ``"callback"`` or ``"fused"``
+            where the callback cannot run.
     """
     if name not in PERIOD_LOOPS:
         raise ValueError(f"period_loop: must be one of {PERIOD_LOOPS}, got {name!r}")
     if name == "python":
         return "python"
     possible = flight_kernel == "compiled" and not disturbed
-    if name == "callback" and not possible:
-        raise ValueError("period_loop: 'callback' needs the compiled flight law and no "
+    if name != "auto" and not possible:
+        raise ValueError(f"period_loop: {name!r} needs the compiled flight law and no "
                          "[disturbance] air or sensing (their hooks run in Python at every "
                          f"step); got flight kernel {flight_kernel!r}"
                          + (", disturbances on" if disturbed else ""))
     reason = callback_unsupported() if possible else None
-    if name == "callback" and reason is not None:
-        raise ValueError(f"period_loop: 'callback' cannot run here: {reason}")
-    return "callback" if possible and reason is None else "python"
+    if name != "auto" and reason is not None:
+        raise ValueError(f"period_loop: {name!r} cannot run here: {reason}")
+    if not possible or reason is not None:
+        return "python"
+    return "fused" if name == "auto" else name
 
 
 class ControlPeriod:

@@ -11,7 +11,10 @@ to rounding, and the log records which one flew). Every
 the command is then the QP output plus the velocity integral of
 controllers/velocity_integral.py) or on a kinematic reference formation
 started on them, which the vehicles then track (``"reference"``; see README).
-The physics steps of a period are :class:`mjsim.control_period.ControlPeriod`.
+The physics steps of a period are :class:`mjsim.control_period.ControlPeriod`;
+with the ``"fused"`` period loop (the default where the control callback
+runs), a sample that needs no Python is one compiled call with its period's
+first step (:mod:`mjsim.fused_sample`), and the loop below takes the others.
 Nothing else touches the state, except the ``[disturbance]`` table's drag,
 an external force through ``xfrc_applied`` (logged); its sensing keys change
 only what the controllers read (:mod:`mjsim.disturbance`).
@@ -38,6 +41,7 @@ from mjsim import step_callback
 from mjsim.assembly import SceneIds, compile_scene, effective_payload_mass
 from mjsim.control_period import PERIOD_LOOPS, ControlPeriod, resolve_period_loop
 from mjsim.disturbance import Air, Sensors, hover_activation, random_streams
+from mjsim.fused_sample import FusedSamples, compile_fused_sample
 from mjsim.guidance import escape_extra, escape_params, guidance_name, qp_params
 from mjsim.kinematic import MAX_LOGGED_EVENTS
 from mjsim.physics_log import PhysicsSamples
@@ -67,8 +71,11 @@ class PhysicsOptions:
             (:data:`mjsim.control_period.PERIOD_LOOPS`): "python" (one mj_step
             call per step), "callback" (one mj_step call per period, the
             compiled law as MuJoCo's control callback; needs the compiled
-            kernel and no ``[disturbance]`` air or sensing) or "auto" (the
-            callback where it can run). Bit for bit the same run.
+            kernel and no ``[disturbance]`` air or sensing), "fused" (the
+            callback, and each control sample that needs no Python one
+            compiled call with its period's first step,
+            :mod:`mjsim.fused_sample`) or "auto" ("fused" where the callback
+            can run). Bit for bit the same run.
     """
 
     payload_mass: float | None = None
@@ -203,7 +210,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                                   record_ctrl=options.record_ctrl, sensing=sensors is not None,
                                   air=air is not None)
     control_period: ControlPeriod | None = None  # bound after the first set_reference
-    records: list[tuple] = []  # (time, QpResult, v_cmd, goal) per sample: PhysicsSamples.record
+    records: list[tuple] = []  # (k, QpResult, v_cmd, goal) per Python sample: PhysicsSamples.record
     rotor_ctrl = plant.rotor_ctrl_view()
     command = GuidanceInput(guide, period, d, plant.hardpoints()[:, :2], use_reference=use_reference,
                             lag=lag, anchor=anchor, tracking=tracking, integral=integral,
@@ -211,39 +218,58 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
 
     period_loop = resolve_period_loop(options.period_loop, kernel_name,
                                       disturbed=air is not None or sensors is not None)
-    if period_loop == "callback":
-        step_callback.compiled_callback()  # compiled once per process, not in the run's time
-    scope = step_callback.installed() if period_loop == "callback" else contextlib.nullcontext()
+    callback_loop = period_loop in ("callback", "fused")
+    if callback_loop:  # compiled once per process (or loaded), not in the run's time
+        step_callback.compiled_callback()
+        if period_loop == "fused":
+            compile_fused_sample()
+    hooked = [0.0]  # [s] spent in period_hook
+
+    def after_period(k: int) -> None:
+        hook_start = time.perf_counter()
+        period_hook(k)
+        hooked[0] += time.perf_counter() - hook_start
+
+    fused: FusedSamples | None = None  # the clean samples' compiled calls, from period 0 on
+    scope = step_callback.installed() if callback_loop else contextlib.nullcontext()
     with scope:  # the control callback, when it runs, is set for the loop only
         start = time.perf_counter()
-        hooked = 0.0  # [s] spent in period_hook
         n = samples
         mujoco.mj_step1(model, data)  # the first period's first half (see mjsim.control_period)
-        for k in range(samples):
+        k = 0
+        while k < samples:
+            pending = 0
+            if fused is not None:  # samples that need no Python, then the one that does
+                k, pending = fused.run(k, samples - 1,
+                                       None if period_hook is None else after_period)
             hard, velocity = log.hardpoints[k], log.velocity[k]
-            sound = reader.read(hard, velocity)  # the state after the last period's mj_step1
-            if k and not sound:  # MuJoCo warned, or the state is not finite, in period k - 1
-                unstable = True
-                problems = reader.warnings()
-                # MuJoCo resets data after a bad acceleration, so name the period instead.
-                t_last = records[-1][0]
-                events.append(f"t={t_last:.3f}..{t_last + period:.3f} s: simulation "
-                              "unstable: " + ("; ".join(problems) or "non-finite state"))
-                n = k  # samples 0..k-1 were logged before the bad steps
-                break
-            if sensors is not None:  # the controllers see the measurement, the log keeps the truth
-                sensors.update()
-                sensors.kinematics()
-                log.measured[k] = sensors.hardpoints()
-                navigation = log.navigation[k]  # true pos, true vel, seen pos, seen vel
-                navigation[0], navigation[1] = qpos[qpos_rows[:3]].T, qvel[qvel_rows[:3]].T
-                navigation[2], navigation[3] = sensors.position.T, sensors.velocity.T
-                velocity = sensors.hardpoint_velocities(out=log.measured_velocity[k])
-                measured = log.measured[k, :, :2]
+            if pending:  # read (sound) and sampled in compiled code; its Python follows
+                result, v_cmd = fused.finish(k, pending, data.time)
             else:
-                measured = hard[:, :2]  # a view into the log; nothing below writes it
-            result, v_cmd = command.step(measured, velocity, data.time)
-            records.append((data.time, result, v_cmd, guide.goal))  # into log after the loop
+                sound = reader.read(hard, velocity)  # the state after the last mj_step1
+                if k and not sound:  # MuJoCo warned, or the state is not finite, in period k - 1
+                    unstable = True
+                    problems = reader.warnings()
+                    # MuJoCo resets data after a bad acceleration, so name the period instead.
+                    t_last = float(log.t[k - 1])
+                    events.append(f"t={t_last:.3f}..{t_last + period:.3f} s: simulation "
+                                  "unstable: " + ("; ".join(problems) or "non-finite state"))
+                    n = k  # samples 0..k-1 were logged before the bad steps
+                    break
+                if sensors is not None:  # the controllers see the measurement, the log the truth
+                    sensors.update()
+                    sensors.kinematics()
+                    log.measured[k] = sensors.hardpoints()
+                    navigation = log.navigation[k]  # true pos, true vel, seen pos, seen vel
+                    navigation[0], navigation[1] = qpos[qpos_rows[:3]].T, qvel[qvel_rows[:3]].T
+                    navigation[2], navigation[3] = sensors.position.T, sensors.velocity.T
+                    velocity = sensors.hardpoint_velocities(out=log.measured_velocity[k])
+                    measured = log.measured[k, :, :2]
+                else:
+                    measured = hard[:, :2]  # a view into the log; nothing below writes it
+                result, v_cmd = command.step(measured, velocity, data.time)
+            log.t[k] = data.time
+            records.append((k, result, v_cmd, guide.goal))  # into log after the loop
             if use_reference:
                 log.reference[k] = command.reference
             if options.record_state:
@@ -263,17 +289,18 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                     model, data, substeps, kernel.bind(*bound), hardpoint_sites,
                     {int(g_) for g_ in ids.obstacle_geoms}, {int(g_) for g_ in moving},
                     air=air, sensors=sensors, ctrl_log=log.ctrl,
-                    compiled_law=kernel.law_arguments(*bound) if period_loop == "callback"
-                    else None)
+                    compiled_law=kernel.law_arguments(*bound) if callback_loop else None)
+                if period_loop == "fused" and command.compiled_sample is not None:
+                    fused = FusedSamples(model, data, reader, log, control_period.callback,
+                                         command, kernel, z_ref, options.record_state)
             control_period.run(log.step_xy[k])
             if air is not None:
                 log.air[k], log.drag[k] = control_period.mean_air, control_period.mean_force
             if period_hook is not None:
-                hook_start = time.perf_counter()
-                period_hook(k)
-                hooked += time.perf_counter() - hook_start
-    wall = time.perf_counter() - start - hooked
-    log.record(records[:n])
+                after_period(k)
+            k += 1
+    wall = time.perf_counter() - start - hooked[0]
+    log.record(records)
     fallbacks = int(log.fallback[:n].sum())
     if fallbacks > len([e for e in events if "QP" in e]):
         events.append(f"... {fallbacks} QP fallbacks in total")

@@ -88,15 +88,16 @@ class PhysicsSamples:
             air=optional((samples, 2), air), drag=optional((samples, 4, 3), air))
 
     def record(self, records: list[tuple]) -> None:
-        """Write the per-sample entries the loop collected, one (time [s],
-        QpResult, v_cmd (4, 2) [m/s], CLF target (x, y) [m]) per sample, into
-        t, u, v_cmd, slack, zoh_scale, relaxed and goal (the loop appends a
-        tuple instead of writing seven rows: each numpy write there runs on
-        caches MuJoCo's step has just evicted)."""
-        t, u, v_cmd, slack = self.t, self.u, self.v_cmd, self.slack
+        """Write the per-sample entries the loop collected, one (sample index,
+        QpResult, v_cmd (4, 2) [m/s], CLF target (x, y) [m]) per sample that
+        the loop took in Python, into u, v_cmd, slack, zoh_scale, relaxed and
+        goal (the loop appends a tuple instead of writing six rows: each
+        numpy write there runs on caches MuJoCo's step has just evicted; the
+        samples of :mod:`mjsim.fused_sample` are logged by the compiled call)."""
+        u, v_cmd, slack = self.u, self.v_cmd, self.slack
         zoh_scale, relaxed, goal = self.zoh_scale, self.relaxed, self.goal
-        for k, (time, result, command, target) in enumerate(records):
-            t[k], goal[k] = time, target
+        for k, result, command, target in records:
+            goal[k] = target
             u[k], v_cmd[k], slack[k] = result.u, command, result.slack
             zoh_scale[k], relaxed[k] = result.zoh_scale, result.relaxed
 

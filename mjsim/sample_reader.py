@@ -109,6 +109,13 @@ class SampleReader:
         self._arrays = (data.site_xpos, data.cvel, data.subtree_com, self._index,
                         self._warning_counts, self._watched, data.qpos)
 
+    @property
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """The compiled read's arrays on mjData, as it takes them: site_xpos,
+        cvel, subtree_com, the (3, P) index, the warning counts, the watched
+        warnings and qpos (:mod:`mjsim.fused_sample` reads them by address)."""
+        return self._arrays
+
     def read(self, position: np.ndarray, velocity: np.ndarray) -> bool:
         """Write the sites' positions (P, 3) [m] and world linear velocities
         (P, 3) [m/s], C-contiguous float64 rows, as mj_objectVelocity gives

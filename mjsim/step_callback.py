@@ -110,6 +110,13 @@ _ACTIVE = np.zeros(1, dtype=np.int64)
 is compiled into the callback, so the array lives as long as the process."""
 
 
+def active_slot() -> np.ndarray:
+    """The one-slot array that holds the running period's context address
+    (0: none runs), for compiled callers that start periods themselves
+    (:mod:`mjsim.fused_sample`); whoever sets it clears it."""
+    return _ACTIVE
+
+
 @dataclass(frozen=True)
 class MjDataLayout:
     """Where the callback finds the contacts in MuJoCo's structs [bytes].
@@ -119,12 +126,15 @@ class MjDataLayout:
         contact_offset: offset of the ``mjContact* contact`` field in mjData.
         contact_size: ``sizeof(mjContact)``.
         contact_geom_offset: offset of ``int geom[2]`` in mjContact.
+        time_offset: offset of ``mjtNum time`` in mjData (the simulation time
+            [s], which :mod:`mjsim.fused_sample` logs from compiled code).
     """
 
     ncon_offset: int
     contact_offset: int
     contact_size: int
     contact_geom_offset: int
+    time_offset: int
 
     def check(self, data: mujoco.MjData) -> None:
         """Raise RuntimeError unless ``data``'s ncon and contact pointer are
@@ -132,6 +142,9 @@ class MjDataLayout:
         ncon = ctypes.c_int32.from_address(data._address + self.ncon_offset).value
         if ncon != data.ncon:
             raise RuntimeError(f"mjData layout: ncon read as {ncon}, MuJoCo says {data.ncon}")
+        time = ctypes.c_double.from_address(data._address + self.time_offset).value
+        if time != data.time:
+            raise RuntimeError(f"mjData layout: time read as {time}, MuJoCo says {data.time}")
         if data.ncon:
             pointer = ctypes.c_uint64.from_address(data._address + self.contact_offset).value
             if pointer != data.contact.dist.ctypes.data:
@@ -201,6 +214,14 @@ def mjdata_layout() -> MjDataLayout:
                      == address for shift, address in anchors)]
     if len(starts) != 1:
         raise RuntimeError(f"mjData layout: {len(starts)} candidates for the qpos field")
+    # time: the one double between ncon and the pointer block that follows two probe values.
+    time_offsets = set(range(aligned, starts[0], 8))
+    for probe in (1234.5678125, -0.000244140625):
+        data.time = probe
+        time_offsets = {offset for offset in time_offsets
+                        if ctypes.c_double.from_address(data._address + offset).value == probe}
+    if len(time_offsets) != 1:
+        raise RuntimeError(f"mjData layout: {len(time_offsets)} candidates for the time field")
     mujoco.mj_resetDataKeyframe(model, data, 3)
     mujoco.mj_forward(model, data)
     if data.ncon != 3:
@@ -209,7 +230,8 @@ def mjdata_layout() -> MjDataLayout:
     layout = MjDataLayout(
         ncon_offset=ncon_offset, contact_offset=starts[0] + 8 * (last - first),
         contact_size=contact.geom.strides[0],
-        contact_geom_offset=contact.geom.ctypes.data - contact.dist.ctypes.data)
+        contact_geom_offset=contact.geom.ctypes.data - contact.dist.ctypes.data,
+        time_offset=time_offsets.pop())
     for key in range(model.nkey):  # ncon 0, 1, 2, 3
         mujoco.mj_resetDataKeyframe(model, data, key)
         mujoco.mj_forward(model, data)
@@ -476,6 +498,19 @@ class PeriodCallback:
         self._context = ctx
         self._context_address = int(ctx.ctypes.data)
         self._data_address = int(data._address)
+        self._period_xy_address = int(self.period_xy.ctypes.data)
+
+    @property
+    def context(self) -> np.ndarray:
+        """The run's context (``X_*`` entries), for :mod:`mjsim.fused_sample`,
+        which starts periods from compiled code (it points ``X_PERIOD_XY`` at
+        the log's row; :meth:`run` points it back at :attr:`period_xy`)."""
+        return self._context
+
+    @property
+    def callback(self) -> ctypes._CFuncPtr:
+        """The control callback this period needs installed."""
+        return self._callback
 
     @property
     def saturated(self) -> int:
@@ -503,6 +538,7 @@ class PeriodCallback:
                                "(mjsim.step_callback.installed)")
         model, data, ctx = self.model, self.data, self._context
         ctx[X_STEP_IN_PERIOD] = 0
+        ctx[X_PERIOD_XY] = self._period_xy_address
         _ACTIVE[0] = self._context_address
         try:
             control_step(self._context_address, self._data_address)  # mj_step2 calls no callback

@@ -22,8 +22,9 @@ def test_physics_bench_replays_the_run_exactly_and_reports_its_samples(kernel: s
     assert result["bare_replay_max_qpos_diff"] == 0.0
     assert result["physics_steps"] == 300
     assert result["flight_kernel"] == flight_kernel_build(kernel)
-    # The compiled law runs a period as one mj_step call (mjsim/step_callback.py).
-    assert result["period_loop"] == ("callback" if kernel == "compiled" else "python")
+    # The compiled law runs a period as one mj_step call (mjsim/step_callback.py),
+    # its clean samples as one compiled call each (mjsim/fused_sample.py).
+    assert result["period_loop"] == ("fused" if kernel == "compiled" else "python")
     runs, bares = result["physics_run_wall_s_samples"], result["bare_step_wall_s_samples"]
     assert len(runs) == len(bares) == PHYSICS_REPEATS
     assert result["physics_run_wall_s"] == float(np.median(runs))

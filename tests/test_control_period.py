@@ -8,6 +8,7 @@ the same states, in the same order.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import tomllib
 from types import SimpleNamespace
 
@@ -186,8 +187,9 @@ def test_a_period_refuses_to_run_without_the_callback_installed() -> None:
 
 @needs_numba
 def test_mjdata_layout_reads_ncon_and_the_contacts_of_a_run() -> None:
-    """The offsets read MuJoCo's own ncon and contact array on the wall run's plant
-    at states with 0 and several contacts; a layout one int off is refused."""
+    """The offsets read MuJoCo's own ncon, contact array and time on the wall
+    run's plant at states with 0 and several contacts; a layout one field off
+    is refused."""
     scenario = wall_scenario()
     flight = HeldCommandFlight(scenario, "python", record_ctrl=False, periods=0)
     layout = step_callback.mjdata_layout()
@@ -200,14 +202,13 @@ def test_mjdata_layout_reads_ncon_and_the_contacts_of_a_run() -> None:
         if data.ncon >= 2:
             break
     assert data.ncon >= 2
-    wrong = step_callback.MjDataLayout(layout.ncon_offset + 4, layout.contact_offset,
-                                       layout.contact_size, layout.contact_geom_offset)
-    with pytest.raises(RuntimeError, match="ncon"):
-        wrong.check(data)
-    wrong = step_callback.MjDataLayout(layout.ncon_offset, layout.contact_offset + 8,
-                                       layout.contact_size, layout.contact_geom_offset)
-    with pytest.raises(RuntimeError, match="contact pointer"):
-        wrong.check(data)
+    assert data.time > 0.0
+    for field, shift, message in (("ncon_offset", 4, "ncon"), ("contact_offset", 8,
+                                                                "contact pointer"),
+                                  ("time_offset", 8, "time")):
+        wrong = dataclasses.replace(layout, **{field: getattr(layout, field) + shift})
+        with pytest.raises(RuntimeError, match=message):
+            wrong.check(data)
 
 
 @needs_numba
@@ -259,11 +260,15 @@ def test_period_loop_names_resolve() -> None:
     assert resolve_period_loop("auto", "numpy", disturbed=False) == "python"
     assert resolve_period_loop("python", "compiled", disturbed=False) == "python"
     assert resolve_period_loop("auto", "compiled", disturbed=True) == "python"
-    expected = "callback" if step_callback.callback_unsupported() is None else "python"
+    expected = "fused" if step_callback.callback_unsupported() is None else "python"
     assert resolve_period_loop("auto", "compiled", disturbed=False) == expected
+    if expected == "fused":
+        assert resolve_period_loop("callback", "compiled", disturbed=False) == "callback"
+        assert resolve_period_loop("fused", "compiled", disturbed=False) == "fused"
     for kernel, disturbed in (("numpy", False), ("compiled", True)):
-        with pytest.raises(ValueError, match="period_loop: 'callback' needs"):
-            resolve_period_loop("callback", kernel, disturbed)
+        for name in ("callback", "fused"):
+            with pytest.raises(ValueError, match=f"period_loop: '{name}' needs"):
+                resolve_period_loop(name, kernel, disturbed)
     with pytest.raises(ValueError, match="period_loop: .*'cuda'"):
         PhysicsOptions(period_loop="cuda")
 

@@ -64,7 +64,9 @@ def test_compiled_sample_flies_the_run_of_the_layers_one_by_one(
     total: Counter = Counter()
     for path, duration in ((None, 12.0), (STALLING, 7.0)):
         scenario = load_scenario(None if path is None else request.config.rootpath / path)
-        options = PhysicsOptions(duration=duration, record_state=False)
+        # The samples in Python, each through CompiledSample.step (the "fused"
+        # loop's calls are held to this loop in tests/test_fused_sample.py).
+        options = PhysicsOptions(duration=duration, record_state=False, period_loop="callback")
         codes: Counter = Counter()
         with monkeypatch.context() as mp:
             _counted(mp, codes)
@@ -134,7 +136,8 @@ def test_a_fallback_through_the_compiled_sample_hovers_as_the_layers_do(
             else:
                 mp.setattr(CompiledSample, "create", classmethod(lambda cls, *args: None))
             return run_physics(load_scenario(), PhysicsOptions(duration=2.0,
-                                                               record_state=False))
+                                                               record_state=False,
+                                                               period_loop="callback"))
 
     codes: Counter = Counter()
     compiled, layered = run(True, codes), run(False, Counter())

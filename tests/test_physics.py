@@ -385,7 +385,9 @@ def test_qp_fallback_in_the_measured_loop_sends_hover_and_holds_the_integral(
     monkeypatch.setattr(GuidanceInput, "step", counted)
     monkeypatch.setattr(CompiledSample, "step", layered_at_150_to_154)
     monkeypatch.setattr(CbfQp, "solve", failing_at_150_to_154)
-    log = run_physics(load_scenario(), PhysicsOptions(duration=2.0, record_state=False))
+    # The Python samples (the "fused" loop's compiled calls would bypass the injection).
+    log = run_physics(load_scenario(), PhysicsOptions(duration=2.0, record_state=False,
+                                                      period_loop="callback"))
     assert np.flatnonzero(log.qp_fallback).tolist() == [150, 151, 152, 153, 154]
     np.testing.assert_array_equal(log.extra["v_cmd"][150:155], 0.0)
     # Before the gap the command carried a non-zero integral, after it resumes.
