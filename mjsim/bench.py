@@ -5,11 +5,13 @@
 * Physics: the whole physics run (no video) vs bare ``mj_step`` on the same
   compiled model for the same number of steps, replaying the run's rotor
   commands open loop (:func:`replay_seconds`), so both visit the same states:
-  PHYSICS_REPEATS (run, replay) pairs back to back, and once more with the
-  replay interleaved period by period (:func:`interleaved_seconds`,
-  ``physics_overhead_ratio_interleaved``), which the machine's load swings
-  cannot split, and once more alternating every INTERLEAVE_CHUNK periods
-  (``physics_overhead_ratio_chunks``). With the compiled flight law (numba)
+  PHYSICS_REPEATS (run, replay) pairs, the two of a pair alternating every
+  INTERLEAVE_CHUNK periods (:func:`interleaved_seconds`), so that the
+  machine's load swings (seconds long here) fall on both, and once more
+  alternating every period (``physics_overhead_ratio_interleaved``, each
+  side on caches the other has just used). Until 2026-12-18 a pair ran
+  back to back, a whole run then a whole replay, which this machine's load
+  split by up to 1.7x (README, "Benchmarks"). With the compiled flight law (numba)
   the numpy kernel is measured too (``numpy_kernel_*``), and so are the
   period loop in Python (one mj_step call per physics step,
   ``python_loop_*``) and the callback loop (a period as one mj_step call with
@@ -43,13 +45,13 @@ from mjsim.runlog import RunLog, atomic_write_json
 from mjsim.scenario import Scenario
 
 PHYSICS_REPEATS = 5
-"""Timed (run, replay) pairs; the machine is shared, so medians are reported."""
+"""Timed (run, replay) pairs, each alternating in chunks; the machine is
+shared, so medians are reported."""
 
 _COMPARED_KEYS = ("physics_run_wall_s", "bare_step_wall_s", "physics_overhead_ratio",
                   "physics_overhead_us_per_step", "real_time_factor",
                   "bare_step_real_time_factor", "real_time_factor_vs_bare",
-                  "physics_overhead_ratio_interleaved", "physics_overhead_ratio_chunks",
-                  "qp_failures")
+                  "physics_overhead_ratio_interleaved", "qp_failures")
 """The physics keys reported again for the other kernel and period loop."""
 
 
@@ -129,9 +131,11 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
     loop (``PhysicsOptions.period_loop``).
 
     One untimed run records data.ctrl at every step; then PHYSICS_REPEATS
-    interleaved pairs (closed-loop run, open-loop replay of those
-    commands), each pair back to back so that both see the same machine
-    load. Medians are reported, with every sample.
+    (closed-loop run, open-loop replay of those commands) pairs, the two of
+    each pair alternating every :data:`INTERLEAVE_CHUNK` periods
+    (:func:`interleaved_seconds`), so that both see the same machine load;
+    and one more with the two alternating every period. Medians over the
+    pairs are reported, with every pair's two wall times.
     """
     options = PhysicsOptions(record_state=False, flight_kernel=flight_kernel,
                              period_loop=period_loop)
@@ -142,23 +146,22 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
     recorded = run_physics(scenario, replace(options, record_ctrl=True), qp=physics_qp)
     ctrl = recorded.extra["ctrl"]
     runs, bares, diffs = [], [], []
-    for _ in range(PHYSICS_REPEATS):
-        log = run_physics(scenario, options)
-        if not np.array_equal(log.p, recorded.p):
-            raise RuntimeError("physics run is not deterministic: replay would not match")
-        bare, final_qpos = replay_seconds(scenario, ctrl)
-        runs.append(log.wall_time_s)
-        bares.append(bare)
-        diffs.append(float(np.max(np.abs(final_qpos - recorded.extra["final_qpos"]))))
-    ratios = [run / bare for run, bare in zip(runs, bares)]
-    run_median = float(np.median(runs))
-    interleaved, interleaved_bare, final_qpos = interleaved_seconds(scenario, options, ctrl)
-    chunked, chunked_bare, chunked_qpos = interleaved_seconds(scenario, options, ctrl,
-                                                              chunk=INTERLEAVE_CHUNK)
-    for log, qpos in ((interleaved, final_qpos), (chunked, chunked_qpos)):
+
+    def check(log: RunLog, qpos: np.ndarray) -> None:
         if not np.array_equal(log.p, recorded.p):
             raise RuntimeError("physics run is not deterministic: replay would not match")
         diffs.append(float(np.max(np.abs(qpos - recorded.extra["final_qpos"]))))
+
+    for _ in range(PHYSICS_REPEATS):
+        log, bare, final_qpos = interleaved_seconds(scenario, options, ctrl,
+                                                    chunk=INTERLEAVE_CHUNK)
+        check(log, final_qpos)
+        runs.append(log.wall_time_s)
+        bares.append(bare)
+    ratios = [run / bare for run, bare in zip(runs, bares)]
+    run_median = float(np.median(runs))
+    interleaved, interleaved_bare, final_qpos = interleaved_seconds(scenario, options, ctrl)
+    check(interleaved, final_qpos)
     return {
         "flight_kernel": flight_kernel_build(flight_kernel),
         "period_loop": resolve_period_loop(period_loop, resolve_flight_kernel(flight_kernel),
@@ -167,6 +170,7 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
         "bare_step_wall_s": float(np.median(bares)),
         "physics_steps": len(ctrl),
         "physics_repeats": PHYSICS_REPEATS,
+        "interleave_chunk_periods": INTERLEAVE_CHUNK,
         "physics_run_wall_s_samples": runs,
         "bare_step_wall_s_samples": bares,
         "bare_replay_max_qpos_diff": max(diffs),
@@ -176,13 +180,10 @@ def physics_bench(scenario: Scenario, flight_kernel: str,
         "physics_overhead_ratio_interleaved": interleaved.wall_time_s / interleaved_bare,
         "interleaved_run_wall_s": interleaved.wall_time_s,
         "interleaved_bare_wall_s": interleaved_bare,
-        "physics_overhead_ratio_chunks": chunked.wall_time_s / chunked_bare,
-        "interleave_chunk_periods": INTERLEAVE_CHUNK,
         "real_time_factor": float(recorded.t[-1]) / run_median,
         "bare_step_real_time_factor": float(recorded.t[-1]) / float(np.median(bares)),
         # The pairs' median of RTF / bare RTF (= bare / run of each pair): the
-        # two medians above are of different samples, which this machine's load
-        # moves apart by more than the code does.
+        # two medians above are of different pairs.
         "real_time_factor_vs_bare": float(np.median(np.divide(bares, runs))),
         "qp_failures": int(recorded.qp_fallback.sum()),
         "physics_qp_osqp_fallbacks": physics_qp.osqp_fallbacks,

@@ -9,7 +9,7 @@ import pytest
 from kernel_params import KERNELS
 
 from controllers.flight_compiled import flight_kernel_build
-from mjsim.bench import PHYSICS_REPEATS, physics_bench
+from mjsim.bench import INTERLEAVE_CHUNK, PHYSICS_REPEATS, physics_bench
 from mjsim.scenario import load_scenario
 
 
@@ -31,7 +31,7 @@ def test_physics_bench_replays_the_run_exactly_and_reports_its_samples(kernel: s
     assert result["physics_overhead_ratio"] == float(np.median(np.divide(runs, bares)))
     assert result["physics_overhead_ratio_interleaved"] == (
         result["interleaved_run_wall_s"] / result["interleaved_bare_wall_s"])
-    assert result["physics_overhead_ratio_chunks"] > 0
+    assert result["interleave_chunk_periods"] == INTERLEAVE_CHUNK
     assert result["real_time_factor"] == pytest.approx(0.3 / result["physics_run_wall_s"])
     assert result["bare_step_real_time_factor"] == pytest.approx(0.3 / result["bare_step_wall_s"])
     assert result["real_time_factor_vs_bare"] == float(np.median(np.divide(bares, runs)))
