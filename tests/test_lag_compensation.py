@@ -64,7 +64,10 @@ def test_physics_qp_sees_the_predicted_hardpoints(tau):
     scenario = load_scenario().with_overrides(**{"safety.lag_compensation": tau,
                                                  "escape.mode": "off"})
     qp = RecordingQp(qp_params(scenario, True, sampled_data=True, projection_allowance=False))
-    log = run_physics(scenario, PhysicsOptions(duration=0.5, record_state=False), qp=qp)
+    # The samples in Python, where the QP's calls can be recorded (the "fused"
+    # loop's compiled calls give the same run: tests/test_fused_sample.py).
+    log = run_physics(scenario, PhysicsOptions(duration=0.5, record_state=False,
+                                               period_loop="callback"), qp=qp)
     expected = log.extra["hardpoints"][:, :, :2] + tau * log.extra["velocity"][:, :, :2]
     assert len(qp.states) == len(log.t)  # one solve per control period
     seen = np.array(qp.states)
