@@ -11,7 +11,8 @@ same order and on the same floats:
 
 1. reads the hardpoints' state into the log (:class:`mjsim.sample_reader.SampleReader`);
 2. runs the compiled sample on it, writing the command into the log's row;
-3. logs the sample's time, QP input, slack, CLF target, flown point and qpos;
+3. logs the sample's time, QP input, slack, CLF target and qpos, and keeps
+   its flown point for the escape layer;
 4. holds the command as the flight law's reference (``hold_reference``);
 5. starts the period: the callback's context points at the log's per-step
    xy row, the period's first law step runs (as
@@ -283,7 +284,7 @@ class FusedSamples:
         ctx[F_QP_STATE], ctx[F_U_HELD] = self._qp_state.ctypes.data, self._u_held.ctypes.data
         ctx[F_INTEGRAL] = _address(sample.integral.constants, "integral constants", (3,))
         ctx[F_Z_REF] = _address(z_ref, "z_ref", (period.context[step_callback.X_N],))
-        self._z_ref = z_ref  # the addresses above stay valid while self lives
+        self._kept = (reader, z_ref)  # their arrays' addresses stay valid while self lives
         self._context = ctx
         self._workspace = None
         self.taken = 0

@@ -219,9 +219,10 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
     period_loop = resolve_period_loop(options.period_loop, kernel_name,
                                       disturbed=air is not None or sensors is not None)
     callback_loop = period_loop in ("callback", "fused")
+    fused_samples = period_loop == "fused" and command.compiled_sample is not None
     if callback_loop:  # compiled once per process (or loaded), not in the run's time
         step_callback.compiled_callback()
-        if period_loop == "fused":
+        if fused_samples:
             compile_fused_sample()
     hooked = [0.0]  # [s] spent in period_hook
 
@@ -230,7 +231,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
         period_hook(k)
         hooked[0] += time.perf_counter() - hook_start
 
-    fused: FusedSamples | None = None  # the clean samples' compiled calls, from period 0 on
+    fused: FusedSamples | None = None  # the clean samples' compiled calls, from sample 1 on
     scope = step_callback.installed() if callback_loop else contextlib.nullcontext()
     with scope:  # the control callback, when it runs, is set for the loop only
         start = time.perf_counter()
@@ -290,7 +291,7 @@ def run_physics(scenario: Scenario, options: PhysicsOptions = PhysicsOptions(),
                     {int(g_) for g_ in ids.obstacle_geoms}, {int(g_) for g_ in moving},
                     air=air, sensors=sensors, ctrl_log=log.ctrl,
                     compiled_law=kernel.law_arguments(*bound) if callback_loop else None)
-                if period_loop == "fused" and command.compiled_sample is not None:
+                if fused_samples:
                     fused = FusedSamples(model, data, reader, log, control_period.callback,
                                          command, kernel, z_ref, options.record_state)
             control_period.run(log.step_xy[k])

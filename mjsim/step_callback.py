@@ -40,10 +40,13 @@ on a probe model with 0, 1, 2 and 3 contacts, and again on each run's data.
 Safety. The callback is process-global. :func:`installed` sets it for a
 ``with`` block and restores the previous one on exit, exceptions included
 (setting it costs ~5 us, so a run installs it once, not per period). It
-acts only while :meth:`PeriodCallback.run` runs and only on that run's
-mjData; any other mj_forward or mj_step in the process meanwhile (another
-MjData, the period's own mj_step1) sees a callback that does nothing. One
-period runs at a time per process (a second one raises).
+acts only while a period runs (:meth:`PeriodCallback.run`, or a period that
+:mod:`mjsim.fused_sample` starts from compiled code through
+:func:`active_slot`) and only on that run's mjData; any other mj_forward or
+mj_step in the process meanwhile (another MjData, the period's own
+mj_step1) sees a callback that does nothing. One period runs at a time per
+process (a second :meth:`PeriodCallback.run` raises; the fused samples
+leave the sample to Python while a period is active).
 
 Not exact: a period in which MuJoCo resets the data after a bad acceleration
 (mj_checkAcc calls mj_forward, hence the callback, once more) logs that
