@@ -50,7 +50,7 @@ from controllers.qp_step_compiled import OUT_LOWER_CHANGED, OUT_NEAREST
 from mjsim import step_callback
 from mjsim.physics_log import PhysicsSamples
 from mjsim.sample_reader import SampleReader
-from mjsim.step_callback import PeriodCallback, mjdata_layout
+from mjsim.step_callback import PeriodCallback, c_array_address, mjdata_layout
 
 UNSOUND = 16
 """:func:`fused_sample`'s code for a state that is not sound (the sample was not taken)."""
@@ -206,11 +206,8 @@ def compile_fused_sample() -> None:
 
 def _address(array: np.ndarray, name: str, shape: tuple[int, ...], dtype: type = np.float64
              ) -> int:
-    """``array``'s address after checking it is C-contiguous with ``shape`` and ``dtype``."""
-    if array.shape != shape or array.dtype != dtype or not array.flags.c_contiguous:
-        raise ValueError(f"FusedSamples: {name} must be C-contiguous {np.dtype(dtype)} of "
-                         f"shape {shape}, got {array.dtype} {array.shape}")
-    return int(array.ctypes.data)
+    """``array``'s checked address (:func:`mjsim.step_callback.c_array_address`)."""
+    return c_array_address(array, name, shape, dtype, owner="FusedSamples")
 
 
 class FusedSamples:
@@ -287,8 +284,6 @@ class FusedSamples:
         self._kept = (reader, z_ref)  # their arrays' addresses stay valid while self lives
         self._context = ctx
         self._workspace = None
-        self.taken = 0
-        """Samples taken by :func:`fused_sample` so far."""
 
     def run(self, k: int, stop: int, after_period: Callable[[int], None] | None
             ) -> tuple[int, int]:
@@ -354,4 +349,3 @@ class FusedSamples:
         self.sample.took(count, bool(self._context[F_LOWER_CHANGED]),
                          self._floats[FL_NEAREST], self._flown[moved])
         self.command.took_compiled(self._u_held.copy())
-        self.taken += count

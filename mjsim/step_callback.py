@@ -421,10 +421,13 @@ class ContactSlots:
         ctx[X_LAST_TOUCH] = self.last_touch.ctypes.data
 
 
-def _c_array(array: np.ndarray, name: str, shape: tuple[int, ...], dtype: type) -> int:
-    """``array``'s address after checking it is C-contiguous with ``shape`` and ``dtype``."""
+def c_array_address(array: np.ndarray, name: str, shape: tuple[int, ...],
+                    dtype: type = np.float64, owner: str = "PeriodCallback") -> int:
+    """``array``'s address after checking it is C-contiguous with ``shape`` and
+    ``dtype`` (compiled code that reads it by address checks nothing); the
+    ValueError names ``owner`` and ``name``."""
     if array.shape != shape or array.dtype != dtype or not array.flags.c_contiguous:
-        raise ValueError(f"PeriodCallback: {name} must be C-contiguous {np.dtype(dtype)} of "
+        raise ValueError(f"{owner}: {name} must be C-contiguous {np.dtype(dtype)} of "
                          f"shape {shape}, got {array.dtype} {array.shape} "
                          f"(contiguous: {array.flags.c_contiguous})")
     return int(array.ctypes.data)
@@ -474,21 +477,21 @@ class PeriodCallback:
         ctx[X_DATA] = data._address
         ctx[X_QPOS], ctx[X_NQ] = data.qpos.ctypes.data, model.nq
         ctx[X_QVEL], ctx[X_NV] = data.qvel.ctypes.data, model.nv
-        ctx[X_INDEX] = _c_array(law.index, "index", (13, n), np.int64)
+        ctx[X_INDEX] = c_array_address(law.index, "index", (13, n), np.int64)
         ctx[X_N] = n
-        ctx[X_REFERENCE] = _c_array(law.reference, "reference", (n, REFERENCE_COLUMNS),
+        ctx[X_REFERENCE] = c_array_address(law.reference, "reference", (n, REFERENCE_COLUMNS),
                                     np.float64)
-        ctx[X_CONSTANTS] = _c_array(law.constants, "constants", (CONSTANTS_SIZE,), np.float64)
-        ctx[X_THRUSTS] = _c_array(law.thrusts, "thrusts", (n, 4), np.float64)
+        ctx[X_CONSTANTS] = c_array_address(law.constants, "constants", (CONSTANTS_SIZE,), np.float64)
+        ctx[X_THRUSTS] = c_array_address(law.thrusts, "thrusts", (n, 4), np.float64)
         ctrl_start = data.ctrl.ctypes.data
         if not ctrl_start <= ctx[X_THRUSTS] <= ctrl_start + 8 * (model.nu - 4 * n):
             raise ValueError("PeriodCallback: the thrusts must be a view of data.ctrl")
         ctx[X_CTRL], ctx[X_NU] = ctrl_start, model.nu
         if ctrl_log is not None:
-            ctx[X_CTRL_LOG] = _c_array(ctrl_log, "ctrl_log", (len(ctrl_log), model.nu),
+            ctx[X_CTRL_LOG] = c_array_address(ctrl_log, "ctrl_log", (len(ctrl_log), model.nu),
                                        np.float64)
             ctx[X_LOG_ROWS] = len(ctrl_log)
-        ctx[X_SITE_XPOS] = _c_array(data.site_xpos, "site_xpos", (model.nsite, 3), np.float64)
+        ctx[X_SITE_XPOS] = c_array_address(data.site_xpos, "site_xpos", (model.nsite, 3), np.float64)
         if sites.size == 0:
             raise ValueError("PeriodCallback: no hardpoint sites")
         ctx[X_SITES], ctx[X_POINTS] = sites.ctypes.data, sites.size
